@@ -1,0 +1,222 @@
+"""Input and output images: the only data that crosses between drivers and logic.
+
+Drivers fill an :class:`InputImage` snapshot each scan; ``step`` turns it into an
+:class:`OutputImage` that the drivers then apply.  Everything here is plain, frozen and
+cheap to copy, so a recorded stream of images replays bit for bit.  Times are integer
+nanoseconds on ``time.monotonic_ns()``.
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+
+class Health(enum.IntEnum):
+    """Device state as the scan sees it (ros2_control style return codes)."""
+
+    OK = 0  # answering, values fresh
+    STALE = 1  # no fresh sample within the configured stale limit
+    ERROR = 2  # answering, but reports an error (exception response, drive fault …)
+    OFFLINE = 3  # never connected / disconnected
+
+
+@dataclass(frozen=True, slots=True)
+class EncoderIn:
+    count: float = 0.0  # unwrapped, continuous count at t_ns
+    t_ns: int = 0  # monotonic time of the sample (request midpoint)
+    health: Health = Health.OFFLINE
+    rejected_jumps: int = 0  # implausible jumps seen and refused by the driver
+    error: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class ConveyorIn:
+    running: bool = False
+    forward: bool = True
+    freq_pct: float = 0.0  # output frequency, % of maximum
+    fault_code: int = 0  # drive error code, 0 = none
+    t_ns: int = 0
+    health: Health = Health.OFFLINE
+    error: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class GripperIn:
+    position_mm: float = 0.0  # finger opening
+    moving: bool = False
+    holding: bool = False  # the device's own "object detected" flag
+    t_ns: int = 0
+    health: Health = Health.OFFLINE
+    error: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class VacuumIn:
+    valve_on: bool = False
+    pressure_kpa: float = 0.0  # gauge pressure, negative = vacuum
+    t_ns: int = 0
+    health: Health = Health.OFFLINE
+    error: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class RobotIn:
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    r: float = 0.0  # tool flange rotation about z, degrees
+    t_ns: int = 0  # time of the position sample
+    moving: bool = False
+    powered: bool = False
+    acked_seq: int = 0  # highest command sequence number the robot has answered
+    refused: int = 0  # moves refused by the driver's workspace check (cumulative)
+    errors: int = 0  # error replies from the robot (cumulative)
+    last_error: str = ""
+    health: Health = Health.OFFLINE
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyIn:
+    estop: bool = False  # True = emergency stop pressed (safe default is "not pressed" only
+    guard_closed: bool = True  # when the safety device reports it)
+    t_ns: int = 0
+    health: Health = Health.OK
+
+
+@dataclass(frozen=True, slots=True)
+class Detection:
+    """One object from the vision worker, placed on the belt plane at its exposure time."""
+
+    t_exposure_ns: int
+    label: str
+    confidence: float
+    u: float  # pixel centre
+    v: float
+    x_mm: float  # centre on the belt plane (camera board frame, see calibration)
+    y_mm: float
+    angle_deg: float  # short-edge grasp axis in the board frame
+    width_mm: float  # short edge
+    length_mm: float  # long edge
+    track_id: int = 0  # vision-side identity across frames (0 = none)
+
+
+@dataclass(frozen=True, slots=True)
+class VisionIn:
+    alive: bool = False
+    frames: int = 0
+    drops: int = 0
+    restarts: int = 0
+    t_ns: int = 0  # time of the worker's last heartbeat
+    health: Health = Health.OFFLINE
+    error: str = ""
+
+
+class CommandKind(enum.Enum):
+    START = "start"
+    STOP = "stop"
+    RESET = "reset"
+    CALIBRATE = "calibrate"  # arg: "begin" | "next" | "abort" | "touch:<n>" | "capture"
+    JOG = "jog"  # arg: "x+10" style, validated by the API
+    RELOAD = "reload"  # recipes validated outside step; arg is a reload generation number
+    HOME = "home"
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    kind: CommandKind
+    arg: str = ""
+    seq: int = 0  # API request id, echoed in events
+
+
+@dataclass(frozen=True, slots=True)
+class InputImage:
+    """One consistent snapshot of everything the cell knows at the start of a scan."""
+
+    encoder: EncoderIn = EncoderIn()
+    conveyor: ConveyorIn = ConveyorIn()
+    gripper: GripperIn = GripperIn()
+    vacuum: VacuumIn = VacuumIn()
+    robot: RobotIn = RobotIn()
+    safety: SafetyIn = SafetyIn()
+    vision: VisionIn = VisionIn()
+    detections: tuple[Detection, ...] = ()  # new since the last scan
+    commands: tuple[Command, ...] = ()  # new since the last scan
+    recipes_generation: int = 0  # bumped when a validated reload is waiting
+
+
+class RobotOp(enum.Enum):
+    MOVE = "MA"  # absolute move
+    MOVE_REL = "MI"  # incremental move
+    HALT = "HALT"
+    POWER = "POWER"
+    CONTROLLER = "CONTROLLER"
+
+
+@dataclass(frozen=True, slots=True)
+class RobotCommand:
+    """A robot request; targets are flange positions in the robot frame (mm, degrees)."""
+
+    op: RobotOp
+    seq: int
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    r: float = 0.0
+    speed_pct: float = 100.0
+    accel_pct: float = 100.0
+    decel_pct: float = 100.0
+    scurve: int = 0
+    straight: bool = False
+    wait: bool = False
+    on: bool = True  # POWER / CONTROLLER argument
+
+
+class GripperMode(enum.Enum):
+    IDLE = "idle"
+    OPEN = "open"  # move to width_mm
+    CLOSE = "close"  # push closed with force_n
+
+
+@dataclass(frozen=True, slots=True)
+class GripperOut:
+    mode: GripperMode = GripperMode.IDLE
+    width_mm: float = 130.0
+    force_n: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class ConveyorOut:
+    run: bool = False
+    forward: bool = True
+    speed_pct: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Lamps:
+    green: bool = False
+    amber: bool = False
+    red: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """Something step wants logged or stored; the writer outside step handles it."""
+
+    name: str  # e.g. "fault.enter", "pick.done"
+    fields: tuple[tuple[str, object], ...] = ()
+
+    def as_dict(self) -> dict[str, object]:
+        return dict(self.fields)
+
+
+@dataclass(frozen=True, slots=True)
+class OutputImage:
+    robot: tuple[RobotCommand, ...] = ()  # new requests this scan, in order
+    gripper: GripperOut = GripperOut()
+    valve_on: bool = False
+    conveyor: ConveyorOut = ConveyorOut()
+    lamps: Lamps = Lamps()
+    events: tuple[Event, ...] = field(default=())
+
+
+SAFE_OUTPUT = OutputImage()
