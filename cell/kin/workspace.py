@@ -1,0 +1,71 @@
+"""The robot's allowed workspace: the one rule set both the driver and the planner obey.
+
+A target (x, y, z, r) in the robot frame (mm, degrees) is allowed when all of these hold:
+
+1. every coordinate is a finite number;
+2. ``z_floor <= z <= z_ceiling`` -- the floor sits above the belt (the reference server
+   itself refuses z < -970, the belt plane; our default floor -960 keeps 10 mm of margin);
+3. ``hypot(x, y) <= xy_radius`` -- a round envelope (Hornet 565: 1130 mm working diameter);
+4. the reference server's frame rule: after rotating the target by ``frame_rotation_deg``
+   (-30°) about z, ``|x'| <= frame_half`` and ``|y'| <= frame_half`` (396 mm) so the gripper
+   does not hit the cell frame;
+5. ``|r| <= r_limit``;
+6. the Delta reaches it: inverse kinematics has a solution inside the joint limits.
+
+``check`` returns None when allowed, else one short reason naming the first rule broken.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from cell.kin.delta import HORNET_565, DeltaGeometry, inverse
+
+
+@dataclass(frozen=True, slots=True)
+class Workspace:
+    z_floor: float = -960.0
+    z_ceiling: float = -700.0
+    xy_radius: float = 565.0
+    frame_half: float | None = 396.0  # None disables the reference-frame rule
+    frame_rotation_deg: float = -30.0
+    r_limit: float = 360.0
+    geometry: DeltaGeometry = field(default=HORNET_565)
+
+    def __post_init__(self) -> None:
+        if not self.z_floor < self.z_ceiling:
+            raise ValueError("z_floor must be below z_ceiling")
+        if self.xy_radius <= 0 or self.r_limit < 0:
+            raise ValueError("xy_radius must be positive and r_limit non-negative")
+
+    def check(self, x: float, y: float, z: float, r: float = 0.0) -> str | None:
+        """None if the target is allowed, else the reason (names the violated limit)."""
+        for name, v in (("x", x), ("y", y), ("z", z), ("r", r)):
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                return f"{name} is not a finite number ({v!r})"
+        if z < self.z_floor:
+            return f"z {z:.3f} below z_floor {self.z_floor:.3f}"
+        if z > self.z_ceiling:
+            return f"z {z:.3f} above z_ceiling {self.z_ceiling:.3f}"
+        rad = math.hypot(x, y)
+        if rad > self.xy_radius:
+            return f"xy radius {rad:.3f} beyond xy_radius {self.xy_radius:.3f}"
+        if self.frame_half is not None:
+            xr, yr = rotate_z(x, y, self.frame_rotation_deg)
+            if abs(xr) > self.frame_half or abs(yr) > self.frame_half:
+                return (f"frame rule: rotated by {self.frame_rotation_deg:g} deg ({xr:.3f}, {yr:.3f})"
+                        f" beyond ±{self.frame_half:g}")
+        if abs(r) > self.r_limit:
+            return f"r {r:.3f} beyond r_limit ±{self.r_limit:g}"
+        if inverse(x, y, z, self.geometry) is None:
+            return f"Delta reach: ({x:.3f}, {y:.3f}, {z:.3f}) has no joint solution within limits"
+        return None
+
+    def contains(self, x: float, y: float, z: float, r: float = 0.0) -> bool:
+        return self.check(x, y, z, r) is None
+
+
+def rotate_z(x: float, y: float, deg: float) -> tuple[float, float]:
+    """Rotate the point (x, y) by deg about z (counter-clockwise positive)."""
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return (c * x - s * y, s * x + c * y)
