@@ -1,0 +1,319 @@
+"""Modbus device profiles: register maps in YAML, validated like the rest of the configuration.
+
+A profile names the registers of one device model by *role* (``count``, ``setpoint``,
+``command`` …).  The device classes in :mod:`cell.io.devices` only know roles, so a
+technician adds another drive model by writing a YAML file, not code.  Roles, their access
+and the named values a role needs are checked per device kind, with file:line errors.
+
+This module is pure configuration schema (no I/O beyond reading the YAML, no drivers), so
+the plant simulator may import it to serve the same register maps.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+from cell.confdsl import ConfigError, Problems, Section, open_file
+
+PROFILE_DIR = Path(__file__).with_name("profiles")
+KINDS = ("encoder", "conveyor", "gripper", "vacuum")
+
+
+@dataclass(frozen=True)
+class RoleRule:
+    access: str  # "r" the role must be readable, "w" writable, "" either
+    values: tuple[str, ...] = ()  # named values the role must define
+
+
+@dataclass(frozen=True)
+class KindSchema:
+    required: Mapping[str, RoleRule]
+    optional: Mapping[str, RoleRule]
+    # param name -> (default or None if required, minval, maxval)
+    params: Mapping[str, tuple[float | None, float, float]]
+
+
+SCHEMAS: dict[str, KindSchema] = {
+    "encoder": KindSchema(
+        required={"count": RoleRule("r")},
+        optional={"mode": RoleRule("w"), "direction": RoleRule("w"), "sample_ms": RoleRule("w"),
+                  "zero": RoleRule("w"), "speed": RoleRule("r")},
+        params={"counts_per_wrap": (None, 2, 2**32), "counts_per_turn": (1024, 1, 2**32),
+                "perimeter_mm": (200.0, 1e-3, 1e5)},
+    ),
+    "conveyor": KindSchema(
+        required={"command": RoleRule("w", ("run_forward", "run_reverse", "stop")),
+                  "setpoint": RoleRule("w")},
+        optional={"fault": RoleRule("r"), "output_freq": RoleRule("r"),
+                  "status": RoleRule("r", ("running_forward", "running_reverse", "stopped"))},
+        params={"rated_hz": (50.0, 1e-3, 1e4)},
+    ),
+    "gripper": KindSchema(
+        required={"command": RoleRule("w", ("move", "push")), "target": RoleRule("w"),
+                  "force": RoleRule("w"), "position": RoleRule("r")},
+        optional={"push_limit": RoleRule("w"), "moving": RoleRule("r"), "holding": RoleRule("r"),
+                  "fault": RoleRule("r"), "valve": RoleRule("w", ("off", "on"))},
+        params={"max_opening_mm": (130.0, 1.0, 1000.0), "max_force_n": (100.0, 0.1, 10000.0)},
+    ),
+    "vacuum": KindSchema(
+        required={"pressure": RoleRule("r")},
+        optional={"valve": RoleRule("w", ("off", "on"))},
+        params={},
+    ),
+}
+
+
+@dataclass(frozen=True)
+class Register:
+    """One value in the device's register space and how it converts to engineering units."""
+
+    name: str
+    address: int
+    table: str = "holding"  # holding (fc 3/6/16) | input (fc 4, read only)
+    width: int = 16  # bits: 16 or 32
+    word_order: str = "big"  # 32-bit only: big = high word at the lower address
+    signed: bool = False
+    scale: float = 1.0  # engineering value = raw * scale
+    access: str = "r"  # r | w | rw
+    unit: str = ""
+    values: tuple[tuple[str, int], ...] = ()  # named raw values (commands, states, faults)
+    minval: float | None = None  # engineering limits checked before a write
+    maxval: float | None = None
+
+    @property
+    def count(self) -> int:
+        return self.width // 16
+
+    @property
+    def readable(self) -> bool:
+        return "r" in self.access
+
+    @property
+    def writable(self) -> bool:
+        return "w" in self.access
+
+    def value_of(self, name: str) -> int:
+        for n, v in self.values:
+            if n == name:
+                return v
+        raise KeyError(f"register {self.name} has no named value {name!r}")
+
+    def name_of(self, raw: int) -> str:
+        for n, v in self.values:
+            if v == raw:
+                return n
+        return ""
+
+    def decode_raw(self, regs: Sequence[int]) -> int:
+        if self.width == 16:
+            raw = regs[0] & 0xFFFF
+        else:
+            hi, lo = (regs[0], regs[1]) if self.word_order == "big" else (regs[1], regs[0])
+            raw = ((hi & 0xFFFF) << 16) | (lo & 0xFFFF)
+        if self.signed and raw >= 1 << (self.width - 1):
+            raw -= 1 << self.width
+        return raw
+
+    def decode(self, regs: Sequence[int]) -> float:
+        return self.decode_raw(regs) * self.scale
+
+    def encode_raw(self, raw: int) -> list[int]:
+        raw &= (1 << self.width) - 1  # two's complement for signed values
+        if self.width == 16:
+            return [raw]
+        hi, lo = (raw >> 16) & 0xFFFF, raw & 0xFFFF
+        return [hi, lo] if self.word_order == "big" else [lo, hi]
+
+    def raw_of(self, value: float) -> int:
+        """Engineering value -> raw integer, clamped to the register's range."""
+        raw = int(round(value / self.scale))
+        lo = -(1 << (self.width - 1)) if self.signed else 0
+        hi = (1 << (self.width - 1)) - 1 if self.signed else (1 << self.width) - 1
+        return min(max(raw, lo), hi)
+
+    def encode(self, value: float) -> list[int]:
+        return self.encode_raw(self.raw_of(value))
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    kind: str
+    description: str
+    registers: Mapping[str, Register]
+    params: Mapping[str, float]
+    setup: tuple[tuple[str, int], ...] = ()  # (role, raw value) written on every (re)connect
+    default_unit: int = 0  # the unit id the reference device ships with (0 = none)
+    source: str = ""
+
+    def reg(self, role: str) -> Register:
+        return self.registers[role]
+
+    def has(self, role: str) -> bool:
+        return role in self.registers
+
+    def param(self, name: str) -> float:
+        return self.params[name]
+
+
+@dataclass(frozen=True)
+class ReadBlock:
+    """Registers read in one transaction: same table, strictly contiguous addresses."""
+
+    table: str
+    address: int
+    count: int
+    roles: tuple[str, ...] = field(default=())
+
+
+def plan_reads(profile: Profile, roles: Sequence[str]) -> list[ReadBlock]:
+    """Group the readable roles into as few reads as possible without reading gaps.
+
+    Gaps are never bridged: a real device may answer ILLEGAL_ADDRESS for an address it
+    does not implement.
+    """
+    regs = sorted((profile.reg(r) for r in roles if profile.has(r)),
+                  key=lambda r: (r.table, r.address))
+    blocks: list[ReadBlock] = []
+    for r in regs:
+        last = blocks[-1] if blocks else None
+        if last and last.table == r.table and last.address + last.count == r.address:
+            blocks[-1] = ReadBlock(r.table, last.address, last.count + r.count, last.roles + (r.name,))
+        else:
+            blocks.append(ReadBlock(r.table, r.address, r.count, (r.name,)))
+    return blocks
+
+
+# -- loading ---------------------------------------------------------------------------
+
+def profile_path(name_or_path: str | Path, search: Sequence[Path] = ()) -> Path:
+    """A profile name (``vfd-ref``) is looked up in ``search`` then the packaged profiles."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or len(p.parts) > 1:
+        return p
+    for d in (*search, PROFILE_DIR):
+        cand = Path(d) / f"{p.name}.yaml"
+        if cand.exists():
+            return cand
+    return PROFILE_DIR / f"{p.name}.yaml"
+
+
+def list_profiles(search: Sequence[Path] = ()) -> list[str]:
+    names = {f.stem for d in (*search, PROFILE_DIR) for f in Path(d).glob("*.yaml")}
+    return sorted(names)
+
+
+def load_profile(name_or_path: str | Path, search: Sequence[Path] = ()) -> Profile:
+    """Load and validate one profile; raises :class:`ConfigError` listing every problem."""
+    problems = Problems()
+    prof = read_profile(profile_path(name_or_path, search), problems)
+    problems.raise_if_any()
+    assert prof is not None
+    return prof
+
+
+def read_profile(path: Path | str, problems: Problems, text: str | None = None) -> Profile | None:
+    """Validate a profile into ``problems`` (for loading it alongside cell.yaml)."""
+    before = len(problems.items)
+    top = open_file(path, problems, text)
+    if not top.valid:
+        return None
+    name = top.getstr("name")
+    kind = top.getchoice("kind", KINDS)
+    description = top.getstr("description", "", nonempty=False)
+    default_unit = top.getint("default_unit", 0, minval=0, maxval=247)
+    schema = SCHEMAS[kind]
+    registers: dict[str, Register] = {}
+    for role, sec in top.getsections("registers"):
+        reg = _read_register(role, sec)
+        if reg is None:
+            continue
+        rule = schema.required.get(role) or schema.optional.get(role)
+        if rule is None:
+            known = ", ".join([*schema.required, *schema.optional])
+            sec.problems.add(sec.file, sec.node, sec.path,
+                             f"unknown register role for kind {kind}; known roles: {known}")
+            continue
+        _check_role(sec, reg, rule)
+        registers[role] = reg
+    if top.has("registers"):
+        for role in schema.required:
+            if role not in registers and not any(p.option == f"registers.{role}" for p in problems.items[before:]):
+                top.error("registers", f"kind {kind} needs register role {role!r}")
+    params: dict[str, float] = {}
+    psec = top.getsection("params", required=False)
+    for pname, (default, lo, hi) in schema.params.items():
+        if default is None:
+            params[pname] = psec.getfloat(pname, minval=lo, maxval=hi)
+        else:
+            params[pname] = psec.getfloat(pname, default, minval=lo, maxval=hi)
+    if psec.node is not None:
+        psec.finish()
+    setup: list[tuple[str, int]] = []
+    for item in top.getseq("setup", required=False):
+        role = item.getstr("register")
+        value = item.getint("value", minval=-(1 << 31), maxval=(1 << 32) - 1)
+        if item.has("register") and role not in registers:
+            item.error("register", f"no register role {role!r} in this profile")
+        elif role in registers and not registers[role].writable:
+            item.error("register", f"register {role!r} is not writable")
+        else:
+            setup.append((role, value))
+        item.finish()
+    if kind == "encoder" and "count" in registers and "counts_per_wrap" in params:
+        if params["counts_per_wrap"] > 2 ** registers["count"].width:
+            top.error("params", f"counts_per_wrap exceeds the {registers['count'].width}-bit count register")
+    top.finish()
+    if len(problems.items) > before:
+        return None
+    return Profile(name=name, kind=kind, description=description, registers=registers,
+                   params=params, setup=tuple(setup), default_unit=default_unit, source=str(path))
+
+
+def _read_register(role: str, sec: Section) -> Register | None:
+    if not sec.valid:
+        return None
+    address = sec.getint("address", minval=0, maxval=65535)
+    table = sec.getchoice("table", ("holding", "input"), "holding")
+    width = sec.getint("width", 16)
+    if width not in (16, 32):
+        sec.error("width", f"must be 16 or 32, got {width}")
+    word_order = sec.getchoice("word_order", ("big", "little"), "big")
+    signed = sec.getbool("signed", False)
+    scale = sec.getfloat("scale", 1.0)
+    if scale == 0:
+        sec.error("scale", "must not be 0")
+    access = sec.getchoice("access", ("r", "w", "rw"), "r")
+    if table == "input" and "w" in access:
+        sec.error("access", "input registers are read only; use table: holding")
+    unit = sec.getstr("unit", "", nonempty=False)
+    sec.getstr("description", "", nonempty=False)
+    minval = sec.getfloat("min", None) if sec.has("min") else None
+    maxval = sec.getfloat("max", None) if sec.has("max") else None
+    values: list[tuple[str, int]] = []
+    if sec.has("values"):
+        vsec = sec.getsection("values")
+        lo = -(1 << (width - 1)) if signed else 0
+        hi = (1 << (width - 1)) - 1 if signed else (1 << width) - 1
+        for vname in vsec.keys():
+            values.append((vname, vsec.getint(vname, minval=lo, maxval=hi)))
+    sec.finish()
+    return Register(name=role, address=address, table=table, width=width if width in (16, 32) else 16,
+                    word_order=word_order, signed=signed, scale=scale or 1.0, access=access,
+                    unit=unit, values=tuple(values), minval=minval, maxval=maxval)
+
+
+def _check_role(sec: Section, reg: Register, rule: RoleRule) -> None:
+    if rule.access == "r" and not reg.readable:
+        sec.error("access", f"role {reg.name} must be readable (r or rw)")
+    if rule.access == "w" and not reg.writable:
+        sec.error("access", f"role {reg.name} must be writable (w or rw)")
+    have = {n for n, _ in reg.values}
+    missing = [v for v in rule.values if v not in have]
+    if missing:
+        sec.error("values" if sec.has("values") else "", f"role {reg.name} needs named values: {', '.join(missing)}")
+
+
+__all__ = ["ConfigError", "Profile", "ReadBlock", "Register", "SCHEMAS", "KINDS", "PROFILE_DIR",
+           "list_profiles", "load_profile", "plan_reads", "profile_path", "read_profile"]
