@@ -1,0 +1,250 @@
+"""Target filter: pixel detections → belt-plane :class:`cell.image.Detection`.
+
+Steps per frame: map each detection to the belt plane through the calibration's
+``pixel_to_plane(u, v) -> (x_mm, y_mm)``; drop partial views at the frame border, objects
+outside the belt's region of interest, sizes outside limits and low confidences (per
+class); then merge views of the same object across consecutive frames by belt-plane
+position, advanced by the belt travel between exposures.  A merged object carries a class
+vote and its best view (highest confidence, nearest the image centre).
+
+Emission (``emit``): ``"confirm"`` sends an object once, as soon as it has ``min_hits``
+views (low latency); ``"exit"`` sends it once when it leaves the view (every view voted).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cell.image import Detection
+from cell.vision.detector import RawDetection, wrap_angle_deg
+
+PixelToPlane = Callable[[float, float], tuple[float, float]]
+
+INF = math.inf
+
+
+@dataclass(frozen=True, slots=True)
+class FilterConfig:
+    # Belt travel direction in the plane frame (the board frame: +x along the belt).
+    belt_direction_deg: float = 0.0
+    # Belt velocity along its direction, mm/s; None = estimate it from matched views.
+    belt_speed_mm_s: float | None = None
+    # Region of interest in belt-aligned coordinates (across: between the belt edges).
+    roi_across_mm: tuple[float, float] = (-INF, INF)
+    roi_along_mm: tuple[float, float] = (-INF, INF)
+    min_width_mm: float = 5.0
+    max_width_mm: float = 200.0
+    min_length_mm: float = 5.0
+    max_length_mm: float = 400.0
+    min_confidence: float = 0.3
+    class_confidence: tuple[tuple[str, float], ...] = ()  # per-label overrides
+    labels: tuple[str, ...] = ()  # accepted labels; empty = all
+    border_margin_px: float = 2.0  # boxes this close to the frame edge are partial views
+    merge_gate_mm: float = 25.0
+    min_hits: int = 2
+    max_missed: int = 2  # frames without a view before an object is closed
+    emit: str = "confirm"  # "confirm" | "exit"
+
+    def threshold(self, label: str) -> float:
+        for k, v in self.class_confidence:
+            if k == label:
+                return v
+        return self.min_confidence
+
+
+@dataclass(slots=True)
+class _View:
+    raw: RawDetection
+    t_ns: int
+    x: float
+    y: float
+    angle_deg: float
+    width_mm: float
+    length_mm: float
+    score: float
+
+
+@dataclass(slots=True)
+class _Track:
+    tid: int
+    x: float  # position at t_ns
+    y: float
+    t_ns: int
+    best: _View
+    votes: dict[str, float] = field(default_factory=dict)
+    hits: int = 0
+    missed: int = 0
+    emitted: bool = False
+
+
+class TargetFilter:
+    def __init__(self, cfg: FilterConfig, pixel_to_plane: PixelToPlane) -> None:
+        if cfg.emit not in ("confirm", "exit"):
+            raise ValueError(f"emit must be 'confirm' or 'exit', not {cfg.emit!r}")
+        self.cfg = cfg
+        self.p2p = pixel_to_plane
+        a = math.radians(cfg.belt_direction_deg)
+        self._dir = (math.cos(a), math.sin(a))
+        self._v = (0.0, 0.0)
+        self._v_known = cfg.belt_speed_mm_s is not None
+        if self._v_known:
+            self.set_speed(float(cfg.belt_speed_mm_s))  # type: ignore[arg-type]
+        self._tracks: list[_Track] = []
+        self._next_id = 1
+        self.rejected: dict[str, int] = {}
+
+    # -- belt motion ---------------------------------------------------------------
+    def set_speed(self, speed_mm_s: float) -> None:
+        """Belt speed along its direction (from the encoder velocity, if the cell has it)."""
+        self._v = (speed_mm_s * self._dir[0], speed_mm_s * self._dir[1])
+        self._v_known = True
+
+    @property
+    def velocity_mm_s(self) -> tuple[float, float]:
+        return self._v
+
+    # -- per view --------------------------------------------------------------------
+    def _reject(self, why: str) -> None:
+        self.rejected[why] = self.rejected.get(why, 0) + 1
+
+    def to_plane(self, d: RawDetection) -> tuple[float, float, float, float, float]:
+        """Centre (x, y), short-edge angle, width and length on the belt plane."""
+        x, y = self.p2p(d.cx, d.cy)
+        c = d.corners()
+        p = np.array([self.p2p(float(u), float(v)) for u, v in c])
+        short = ((p[0] - p[1]) + (p[3] - p[2])) / 2.0
+        long_ = ((p[1] - p[2]) + (p[0] - p[3])) / 2.0
+        w, ln = float(np.hypot(*short)), float(np.hypot(*long_))
+        if w > ln:  # the map stretched the rectangle the other way
+            w, ln, short = ln, w, long_
+        ang = wrap_angle_deg(math.degrees(math.atan2(short[1], short[0])))
+        return float(x), float(y), ang, w, ln
+
+    def _accept(self, d: RawDetection, shape: tuple[int, int]) -> _View | None:
+        cfg = self.cfg
+        if cfg.labels and d.label not in cfg.labels:
+            self._reject("label")
+            return None
+        if d.confidence < cfg.threshold(d.label):
+            self._reject("confidence")
+            return None
+        h, w = shape
+        m = cfg.border_margin_px
+        x1, y1, x2, y2 = d.box
+        if x1 <= m or y1 <= m or x2 >= w - 1 - m or y2 >= h - 1 - m:
+            self._reject("border")
+            return None
+        x, y, ang, wmm, lmm = self.to_plane(d)
+        along = x * self._dir[0] + y * self._dir[1]
+        across = -x * self._dir[1] + y * self._dir[0]
+        if not (cfg.roi_across_mm[0] <= across <= cfg.roi_across_mm[1]
+                and cfg.roi_along_mm[0] <= along <= cfg.roi_along_mm[1]):
+            self._reject("roi")
+            return None
+        if not (cfg.min_width_mm <= wmm <= cfg.max_width_mm
+                and cfg.min_length_mm <= lmm <= cfg.max_length_mm):
+            self._reject("size")
+            return None
+        # Best view: confident and central (less distortion, least occluded by the edge).
+        r = math.hypot((d.cx - w / 2) / (w / 2), (d.cy - h / 2) / (h / 2))
+        return _View(d, 0, x, y, ang, wmm, lmm, d.confidence - 0.1 * r)
+
+    # -- per frame -----------------------------------------------------------------
+    def update(self, raws: Sequence[RawDetection], t_exposure_ns: int,
+               image_shape: tuple[int, ...]) -> list[Detection]:
+        """Take one frame's detections; return the objects to send now."""
+        shape = (int(image_shape[0]), int(image_shape[1]))
+        views = []
+        for d in raws:
+            v = self._accept(d, shape)
+            if v is not None:
+                v.t_ns = t_exposure_ns
+                views.append(v)
+        # Predict every open object to this exposure, then match nearest pairs first.
+        pairs = []
+        for ti, tr in enumerate(self._tracks):
+            dt = (t_exposure_ns - tr.t_ns) * 1e-9
+            px, py = tr.x + self._v[0] * dt, tr.y + self._v[1] * dt
+            for vi, v in enumerate(views):
+                dist = math.hypot(v.x - px, v.y - py)
+                if dist <= self.cfg.merge_gate_mm:
+                    pairs.append((dist, ti, vi))
+        pairs.sort()
+        used_t: set[int] = set()
+        used_v: set[int] = set()
+        moves = []
+        for _, ti, vi in pairs:
+            if ti in used_t or vi in used_v:
+                continue
+            used_t.add(ti)
+            used_v.add(vi)
+            tr, v = self._tracks[ti], views[vi]
+            dt = (t_exposure_ns - tr.t_ns) * 1e-9
+            if dt > 0:
+                moves.append(((v.x - tr.x) / dt, (v.y - tr.y) / dt))
+            self._add_view(tr, v)
+        if moves and not self._v_known:
+            # Median of this frame's object motions, smoothed: robust to one bad match.
+            mv = np.median(np.array(moves), axis=0)
+            self._v = (0.7 * self._v[0] + 0.3 * float(mv[0]),
+                       0.7 * self._v[1] + 0.3 * float(mv[1]))
+        for vi, v in enumerate(views):
+            if vi not in used_v:
+                tr = _Track(self._next_id, v.x, v.y, v.t_ns, v)
+                self._next_id += 1
+                self._add_view(tr, v)
+                self._tracks.append(tr)
+        out: list[Detection] = []
+        keep: list[_Track] = []
+        for tr in self._tracks:
+            if tr.t_ns != t_exposure_ns:  # not seen in this frame
+                tr.missed += 1
+            if tr.missed > self.cfg.max_missed:
+                if self.cfg.emit == "exit" and tr.hits >= self.cfg.min_hits:
+                    out.append(self._detection(tr))
+                continue
+            if self.cfg.emit == "confirm" and not tr.emitted and tr.hits >= self.cfg.min_hits:
+                tr.emitted = True
+                out.append(self._detection(tr))
+            keep.append(tr)
+        self._tracks = keep
+        return out
+
+    def flush(self) -> list[Detection]:
+        """End of stream: send every object not sent yet that has enough views."""
+        out = [self._detection(t) for t in self._tracks
+               if not t.emitted and t.hits >= self.cfg.min_hits]
+        self._tracks = []
+        return out
+
+    @property
+    def open_tracks(self) -> int:
+        return len(self._tracks)
+
+    def _add_view(self, tr: _Track, v: _View) -> None:
+        tr.x, tr.y, tr.t_ns = v.x, v.y, v.t_ns
+        tr.hits += 1
+        tr.missed = 0
+        tr.votes[v.raw.label] = tr.votes.get(v.raw.label, 0.0) + v.raw.confidence
+        if v.score > tr.best.score or tr.best is v:
+            tr.best = v
+
+    def _detection(self, tr: _Track) -> Detection:
+        label = max(tr.votes.items(), key=lambda kv: kv[1])[0]
+        b = tr.best
+        return Detection(
+            t_exposure_ns=b.t_ns,
+            label=label,
+            confidence=min(1.0, tr.votes[label] / tr.hits),
+            u=b.raw.cx,
+            v=b.raw.cy,
+            x_mm=b.x,
+            y_mm=b.y,
+            angle_deg=b.angle_deg,
+            width_mm=b.width_mm,
+            length_mm=b.length_mm,
+            track_id=tr.tid,
+        )

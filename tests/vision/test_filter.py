@@ -1,0 +1,146 @@
+"""Target filter: plane mapping, ROI/size/confidence, merging across frames."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from cell.vision.detector import from_box, from_min_area_rect
+from cell.vision.filter import FilterConfig, TargetFilter
+
+SHAPE = (600, 800, 3)
+MM_PER_PX = 0.5
+DT = 100_000_000  # 10 fps
+
+
+def p2p(u: float, v: float) -> tuple[float, float]:
+    return (u * MM_PER_PX, v * MM_PER_PX)
+
+
+def box_at(x_mm, y_mm, w_mm=40.0, l_mm=80.0, label="metal_can", conf=0.9):
+    """An object centred at (x, y) mm, long edge across the belt (image v)."""
+    u, v = x_mm / MM_PER_PX, y_mm / MM_PER_PX
+    hw, hl = w_mm / MM_PER_PX / 2, l_mm / MM_PER_PX / 2
+    return from_box(u - hw, v - hl, u + hw, v + hl, label, conf, 0)
+
+
+def run(f, frames):
+    out = []
+    for i, raws in enumerate(frames):
+        out += f.update(raws, (i + 1) * DT, SHAPE)
+    return out
+
+
+def test_plane_geometry_of_a_rotated_rect():
+    f = TargetFilter(FilterConfig(), p2p)
+    d = from_min_area_rect(((400.0, 300.0), (60.0, 100.0), 30.0), "carton", 0.9, 3)
+    assert d.width_px == 60 and d.length_px == 100 and d.angle_deg == pytest.approx(30.0)
+    x, y, ang, w, ln = f.to_plane(d)
+    assert (x, y) == pytest.approx((200.0, 150.0))
+    assert (w, ln) == pytest.approx((30.0, 50.0))
+    assert ang == pytest.approx(30.0)
+    # A plane frame rotated by 90° about the optical axis rotates the grasp axis too.
+    f2 = TargetFilter(FilterConfig(), lambda u, v: (-v * 0.5, u * 0.5))
+    assert f2.to_plane(d)[2] == pytest.approx(-60.0)
+    # Wider-than-long rect from OpenCV: the short edge is chosen.
+    d2 = from_min_area_rect(((400.0, 300.0), (100.0, 60.0), 10.0), "carton", 0.9, 3)
+    assert d2.width_px == 60 and d2.angle_deg == pytest.approx(100.0 - 180.0)
+
+
+def test_duplicates_across_frames_merge_with_class_vote():
+    f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit"), p2p)
+    labels = ["metal_can", "metal_can", "plastic_bottle", "metal_can", "metal_can"]
+    frames = [[box_at(60 + 10 * i, 150, label=lab)] for i, lab in enumerate(labels)]
+    out = run(f, frames + [[]] * 3)
+    assert len(out) == 1
+    d = out[0]
+    assert d.label == "metal_can" and d.confidence == pytest.approx(0.9 * 4 / 5)
+    # Best view: the most central one (u nearest 400 px = 200 mm).
+    assert d.x_mm == pytest.approx(100.0) and d.t_exposure_ns == 5 * DT
+    assert (d.width_mm, d.length_mm, d.angle_deg) == pytest.approx((40.0, 80.0, 0.0))
+
+
+def test_confirm_mode_sends_once_at_min_hits():
+    f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, min_hits=2), p2p)
+    sent = [f.update([box_at(60 + 10 * i, 150)], (i + 1) * DT, SHAPE) for i in range(6)]
+    assert [len(s) for s in sent] == [0, 1, 0, 0, 0, 0]
+    assert sent[1][0].track_id == 1
+
+
+def test_touching_objects_stay_apart():
+    f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit"), p2p)
+    # Two objects side by side across the belt, edges touching (centres 40 mm apart),
+    # and a third touching the first along the belt.
+    frames = []
+    for i in range(4):
+        x = 80 + 10 * i
+        frames.append([box_at(x, 100, label="metal_can"), box_at(x, 180, label="carton"),
+                       box_at(x + 40, 100, w_mm=40, label="fruit")])
+    out = run(f, frames + [[]] * 3)
+    assert sorted((d.label, round(d.y_mm)) for d in out) == [
+        ("carton", 180), ("fruit", 100), ("metal_can", 100)]
+    assert len({d.track_id for d in out}) == 3
+
+
+def test_object_entering_and_leaving_view():
+    f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit", min_hits=2), p2p)
+    # Enters at the left edge (partial views are rejected), crosses, leaves on the right.
+    out = []
+    for i in range(45):
+        x_mm = -20 + 10 * i
+        d = box_at(x_mm, 150)
+        vis = d.box[2] > 0 and d.box[0] < 800
+        raws = []
+        if vis:  # clip like a detector would at the frame edge
+            x1, y1, x2, y2 = max(d.box[0], 0), d.box[1], min(d.box[2], 799), d.box[3]
+            raws = [from_box(x1, y1, x2, y2, "metal_can", 0.9, 0)]
+        out += f.update(raws, (i + 1) * DT, SHAPE)
+    assert len(out) == 1
+    assert f.rejected["border"] >= 4
+    assert out[0].width_mm == pytest.approx(40.0)  # a full view, not a clipped one
+    assert f.open_tracks == 0
+
+
+def test_unknown_speed_is_estimated():
+    # 12 mm per frame with a 25 mm gate and no speed given: matching still works and
+    # the estimate converges to the belt speed (120 mm/s).
+    f = TargetFilter(FilterConfig(emit="exit"), p2p)
+    out = run(f, [[box_at(40 + 12 * i, 150)] for i in range(25)] + [[]] * 3)
+    assert len(out) == 1
+    assert f.velocity_mm_s[0] == pytest.approx(120.0, rel=0.05)
+    # Known speed lets a coarse frame rate (40 mm per frame) merge too; without it
+    # every frame would be a new object.
+    fk = TargetFilter(FilterConfig(belt_speed_mm_s=400.0, emit="exit"), p2p)
+    assert len(run(fk, [[box_at(40 + 40 * i, 150)] for i in range(8)] + [[]] * 3)) == 1
+    fu = TargetFilter(FilterConfig(emit="exit", min_hits=1), p2p)
+    assert len(run(fu, [[box_at(40 + 40 * i, 150)] for i in range(8)] + [[]] * 3)) == 8
+
+
+def test_roi_size_and_class_confidence():
+    cfg = FilterConfig(min_hits=1, roi_across_mm=(50.0, 250.0), min_width_mm=20.0,
+                       max_length_mm=150.0, class_confidence=(("bag", 0.8),))
+    f = TargetFilter(cfg, p2p)
+    raws = [
+        box_at(100, 20, l_mm=30),  # off the belt (across < 50)
+        box_at(150, 150, w_mm=10, l_mm=30),  # too narrow
+        box_at(200, 150, l_mm=200),  # too long
+        box_at(250, 150, label="bag", conf=0.7),  # bag needs 0.8
+        box_at(300, 150, label="metal_can", conf=0.7),  # default 0.3 is fine
+    ]
+    out = f.update(raws, DT, SHAPE)
+    assert [d.label for d in out] == ["metal_can"]
+    assert f.rejected == {"roi": 1, "size": 2, "confidence": 1}
+    # Belt running along image v: ROI is measured across it, i.e. along x.
+    f2 = TargetFilter(FilterConfig(min_hits=1, belt_direction_deg=90.0,
+                                   roi_across_mm=(-250.0, -50.0)), p2p)
+    assert len(f2.update([box_at(100, 150), box_at(20, 150, l_mm=30)], DT, SHAPE)) == 1
+
+
+def test_flush_sends_pending():
+    f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit"), p2p)
+    run(f, [[box_at(60 + 10 * i, 150)] for i in range(3)])
+    out = f.flush()
+    assert len(out) == 1 and f.open_tracks == 0
+    with pytest.raises(ValueError):
+        TargetFilter(FilterConfig(emit="never"), p2p)
+    assert math.isinf(FilterConfig().roi_along_mm[1])
