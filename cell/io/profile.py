@@ -10,6 +10,7 @@ the plant simulator may import it to serve the same register maps.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -289,11 +290,11 @@ def _read_register(role: str, sec: Section) -> Register | None:
         sec.error("access", "input registers are read only; use table: holding")
     unit = sec.getstr("unit", "", nonempty=False)
     sec.getstr("description", "", nonempty=False)
-    minval = sec.getfloat("min", None) if sec.has("min") else None
-    maxval = sec.getfloat("max", None) if sec.has("max") else None
+    minval = sec.getfloat("min", math.nan)
+    maxval = sec.getfloat("max", math.nan)
     values: list[tuple[str, int]] = []
-    if sec.has("values"):
-        vsec = sec.getsection("values")
+    vsec = sec.getsection("values", required=False)
+    if vsec.node is not None:
         lo = -(1 << (width - 1)) if signed else 0
         hi = (1 << (width - 1)) - 1 if signed else (1 << width) - 1
         for vname in vsec.keys():
@@ -301,7 +302,9 @@ def _read_register(role: str, sec: Section) -> Register | None:
     sec.finish()
     return Register(name=role, address=address, table=table, width=width if width in (16, 32) else 16,
                     word_order=word_order, signed=signed, scale=scale or 1.0, access=access,
-                    unit=unit, values=tuple(values), minval=minval, maxval=maxval)
+                    unit=unit, values=tuple(values),
+                    minval=None if math.isnan(minval) else minval,
+                    maxval=None if math.isnan(maxval) else maxval)
 
 
 def _check_role(sec: Section, reg: Register, rule: RoleRule) -> None:

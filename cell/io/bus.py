@@ -1,0 +1,175 @@
+"""One bus loop per bus: a thread that owns the link, polls on a schedule, writes on request.
+
+Devices on one RS485 line (or one Modbus TCP connection) share a :class:`Bus`.  The loop:
+
+* (re)connects with exponential backoff; on each connect it runs the registered
+  ``on_connect`` hooks (device setup registers, re-asserting the last outputs);
+* runs queued write jobs first and again between reads, so a write requested by the scan
+  waits at most one transaction;
+* reads every poll that is due; period 0 means "every bus turn" (the encoder), slower
+  devices poll less often;
+* paces turns with ``min_turn_s`` so a fast peer does not turn the loop into a spin.
+
+It never runs inside the scan and never raises: the devices see replies (with request
+midpoint timestamps) and the scan sees staleness through the devices' snapshots.
+"""
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from cell.io.modbus import BusSpec, ModbusLink, Reply, ReplyKind
+
+
+@dataclass
+class Poll:
+    """A periodic read.  ``on_reply`` runs in the bus thread and must be quick."""
+
+    unit: int
+    table: str
+    address: int
+    count: int
+    period_ns: int
+    on_reply: Callable[[Reply], None]
+    next_due_ns: int = 0
+
+
+@dataclass
+class BusStats:
+    turns: int = 0
+    reads: int = 0
+    writes: int = 0
+    timeouts: int = 0
+    exceptions: int = 0
+    connects: int = 0
+    connect_failures: int = 0
+
+
+Job = Callable[[ModbusLink], None]
+
+
+class Bus:
+    def __init__(self, spec: BusSpec, name: str = ""):
+        self.spec = spec
+        self.name = name or spec.label
+        self.link = ModbusLink(spec)
+        self.stats = BusStats()
+        self._polls: list[Poll] = []
+        self._jobs: collections.deque[Job] = collections.deque()
+        self._on_connect: list[Callable[[], None]] = []
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.connected = False
+        self.last_error = ""
+
+    # -- set-up (before start) ---------------------------------------------------------
+    def add_poll(self, poll: Poll) -> None:
+        self._polls.append(poll)
+
+    def add_on_connect(self, hook: Callable[[], None]) -> None:
+        self._on_connect.append(hook)
+
+    # -- from any thread ---------------------------------------------------------------
+    def submit(self, job: Job) -> None:
+        """Queue a write job; it runs before the next read on this bus."""
+        self._jobs.append(job)  # deque.append is atomic
+        self._wake.set()
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name=f"bus {self.name}", daemon=True)
+            self._thread.start()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        self.link.close()
+        self.connected = False
+
+    # -- the loop (bus thread only) ------------------------------------------------------
+    def _run(self) -> None:
+        backoff = self.spec.backoff_min_s
+        timeouts = 0
+        min_turn_ns = int(self.spec.min_turn_s * 1e9)
+        while not self._stop.is_set():
+            if not self.link.connected:
+                self.connected = False
+                if not self.link.connect():
+                    self.stats.connect_failures += 1
+                    self.last_error = self.link.last_error
+                    self._wait(backoff)
+                    backoff = min(backoff * 2, self.spec.backoff_max_s)
+                    continue
+                self.stats.connects += 1
+                self.connected = True
+                self.last_error = ""
+                backoff = self.spec.backoff_min_s
+                timeouts = 0
+                for hook in self._on_connect:
+                    hook()
+            turn_start = time.monotonic_ns()
+            self.stats.turns += 1
+            lost = self._run_jobs()
+            for poll in self._polls:
+                if lost or self._stop.is_set():
+                    break
+                now = time.monotonic_ns()
+                if poll.next_due_ns > now:
+                    continue
+                reply = self.link.read(poll.unit, poll.table, poll.address, poll.count)
+                poll.next_due_ns = now + poll.period_ns
+                self.stats.reads += 1
+                if reply.kind == ReplyKind.TIMEOUT:
+                    self.stats.timeouts += 1
+                    timeouts += 1
+                elif reply.kind == ReplyKind.EXCEPTION:
+                    self.stats.exceptions += 1
+                    timeouts = 0
+                elif reply.kind == ReplyKind.OK:
+                    timeouts = 0
+                poll.on_reply(reply)
+                if reply.kind == ReplyKind.CONNECTION:
+                    lost = True
+                    self.last_error = reply.error
+                elif self._jobs:
+                    lost = self._run_jobs()
+            if timeouts >= self.spec.drop_after_timeouts:
+                # a half-open TCP connection or a hung gateway: start afresh
+                self.last_error = f"{timeouts} timeouts in a row, reconnecting"
+                self.link.close()
+                timeouts = 0
+                continue
+            if lost:
+                self.link.close()
+                continue
+            # sleep until the next poll is due (or a write arrives), at least min_turn
+            next_due = min((p.next_due_ns for p in self._polls), default=turn_start + 50_000_000)
+            wake_at = max(next_due, turn_start + min_turn_ns)
+            delay = (wake_at - time.monotonic_ns()) / 1e9
+            if delay > 0 and not self._jobs:
+                self._wait(delay)
+
+    def _wait(self, seconds: float) -> None:
+        self._wake.wait(seconds)
+        self._wake.clear()
+
+    def _run_jobs(self) -> bool:
+        """Run queued jobs; True if the connection was lost meanwhile."""
+        while self._jobs:
+            job = self._jobs.popleft()
+            job(self.link)
+            self.stats.writes += 1
+            if not self.link.connected:
+                return True
+        return False
+
+
+__all__ = ["Bus", "BusStats", "Job", "Poll"]

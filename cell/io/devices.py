@@ -1,0 +1,466 @@
+"""Modbus devices: encoder, conveyor drive, gripper, vacuum — profile driven.
+
+Each device registers its polls on a :class:`~cell.io.bus.Bus`; replies arrive in the bus
+thread and update one immutable "latest" state.  The scan calls ``snapshot(now_ns)`` (cheap,
+lock free: one attribute read) to get the matching dataclass of :mod:`cell.image`, and
+``apply(out)`` with the latest output value; a write is queued only when the value changed
+(and re-asserted after a reconnect, as a fieldbus re-sends its process image).
+
+Health, evaluated at snapshot time so a dead bus thread cannot hide it:
+ERROR while the last answer to any of the device's reads was a Modbus exception (or the
+device reports a fault), OFFLINE until the first good answer, STALE when the newest good
+sample is older than the stale limit, else OK.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Iterable, Mapping
+
+from cell.image import (ConveyorIn, ConveyorOut, EncoderIn, GripperIn, GripperMode, GripperOut,
+                        Health, VacuumIn)
+from cell.io.bus import Bus, Poll
+from cell.io.modbus import BusSpec, ModbusLink, Reply, ReplyKind
+from cell.io.profile import Profile, load_profile, plan_reads
+
+
+@dataclass(frozen=True)
+class DeviceSpec:
+    """One Modbus device as the lead's cell.yaml mapping describes it."""
+
+    name: str  # "encoder", "conveyor", "gripper", "vacuum"
+    kind: str  # encoder | conveyor | gripper | vacuum
+    bus: BusSpec
+    unit: int
+    profile: str  # profile name (packaged) or path to a YAML file
+    poll_s: float = 0.0  # 0 = every bus turn
+    stale_s: float = 0.2
+    # encoder
+    max_speed_mm_s: float = 600.0  # physically possible belt speed; faster jumps are rejected
+    jump_slack_counts: float = 16.0  # quantisation and timestamp jitter allowance
+    rebase_after: int = 3  # consecutive samples agreeing on a new count -> accept as offset
+    # vacuum: where the suction valve is (reference: on the gripper, unit 2)
+    valve_unit: int = 0  # 0 = the valve role is in this device's own profile
+    valve_profile: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class _Block:
+    """Latest state of one read block."""
+
+    ok_ns: int = 0  # midpoint time of the last good answer (0 = never)
+    regs: tuple[int, ...] = ()
+    error: str = ""  # named Modbus exception while the last answer was one
+    last_problem: str = ""  # last timeout/connection message, for STALE reasons
+
+
+class ModbusDevice:
+    kind = ""
+
+    def __init__(self, spec: DeviceSpec, bus: Bus, profile: Profile | None = None):
+        self.spec = spec
+        self.name = spec.name
+        self.bus = bus
+        self.profile = profile or load_profile(spec.profile)
+        if self.profile.kind != self.kind:
+            raise ValueError(f"device {spec.name}: profile {self.profile.name} is for a "
+                             f"{self.profile.kind}, not a {self.kind}")
+        self.unit = spec.unit
+        self.stale_ns = int(spec.stale_s * 1e9)
+        self._blocks: list[_Block] = []
+        self._plans = plan_reads(self.profile, self.read_roles())
+        for i, plan in enumerate(self._plans):
+            self._blocks.append(_Block())
+            bus.add_poll(Poll(self.unit, plan.table, plan.address, plan.count,
+                              int(spec.poll_s * 1e9), self._make_handler(i)))
+        # outputs: desired and confirmed register values, by (unit, role)
+        self._desired: tuple[tuple[int, str, int], ...] = ()
+        self._written: dict[tuple[int, str], int] = {}
+        self._queued = False
+        self._retry_at_ns = 0  # after a failed write, wait before trying again
+        self.write_error = ""
+        bus.add_on_connect(self._on_connect)
+
+    # -- subclass hooks ------------------------------------------------------------------
+    def read_roles(self) -> list[str]:
+        return [r for r, reg in self.profile.registers.items() if reg.readable]
+
+    def on_block(self, index: int, reply: Reply) -> None:
+        """Called in the bus thread after a block's state was updated."""
+
+    # -- reads ---------------------------------------------------------------------------
+    def _make_handler(self, i: int):  # type: ignore[no-untyped-def]
+        def handle(reply: Reply) -> None:
+            old = self._blocks[i]
+            if reply.kind == ReplyKind.OK:
+                self._blocks[i] = _Block(reply.t_ns, reply.regs, "", "")
+            elif reply.kind == ReplyKind.EXCEPTION:
+                plan = self._plans[i]
+                self._blocks[i] = replace(old, error=f"{reply.error} reading unit {self.unit} "
+                                                     f"@0x{plan.address:04X}")
+            else:
+                self._blocks[i] = replace(old, last_problem=reply.error)
+            self.on_block(i, reply)
+        return handle
+
+    def _value(self, role: str) -> float | None:
+        """Engineering value of a readable role from the latest block, None if never read."""
+        for plan, blk in zip(self._plans, self._blocks):
+            if role in plan.roles and blk.regs:
+                reg = self.profile.reg(role)
+                off = reg.address - plan.address
+                return reg.decode(blk.regs[off:off + reg.count])
+        return None
+
+    def _raw(self, role: str) -> int | None:
+        for plan, blk in zip(self._plans, self._blocks):
+            if role in plan.roles and blk.regs:
+                reg = self.profile.reg(role)
+                off = reg.address - plan.address
+                return reg.decode_raw(blk.regs[off:off + reg.count])
+        return None
+
+    def health(self, now_ns: int | None = None) -> tuple[Health, str, int]:
+        """(health, error text, time of the oldest block's newest good sample)."""
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        blocks = self._blocks
+        for b in blocks:
+            if b.error:
+                return Health.ERROR, b.error, min(x.ok_ns for x in blocks)
+        t = min((b.ok_ns for b in blocks), default=0)
+        if t == 0:
+            why = next((b.last_problem for b in blocks if b.last_problem), "") or self.bus.last_error
+            return Health.OFFLINE, why or "no answer yet", 0
+        age = now - t
+        if age > self.stale_ns:
+            why = next((b.last_problem for b in blocks if b.last_problem), "") or self.bus.last_error
+            return Health.STALE, f"no fresh sample for {age / 1e6:.0f} ms" + (f": {why}" if why else ""), t
+        if self.write_error:
+            return Health.OK, self.write_error, t
+        return Health.OK, "", t
+
+    # -- writes --------------------------------------------------------------------------
+    def _set_desired(self, desired: Iterable[tuple[int, str, int]]) -> None:
+        desired = tuple(desired)
+        if desired == self._desired and (self._queued or self._all_written(desired)
+                                         or time.monotonic_ns() < self._retry_at_ns):
+            return
+        self._desired = desired
+        if not self._all_written(desired) and not self._queued:
+            self._queued = True
+            self.bus.submit(self._flush)
+
+    def _all_written(self, desired: tuple[tuple[int, str, int], ...]) -> bool:
+        return all(self._written.get((u, r)) == v for u, r, v in desired)
+
+    def _flush(self, link: ModbusLink) -> None:
+        """Bus thread: write what changed; the command (last item) goes if anything did."""
+        self._queued = False
+        desired = self._desired
+        changed = not self._all_written(desired)
+        for i, (unit, role, raw) in enumerate(desired):
+            last = i == len(desired) - 1
+            if self._written.get((unit, role)) == raw and not (last and changed and self._has_command()):
+                continue
+            reg = self._reg_for(unit, role)
+            reply = link.write(unit, reg.address, reg.encode_raw(raw))
+            if reply.ok:
+                self._written[(unit, role)] = raw
+                self.write_error = ""
+            else:
+                self.write_error = f"write {role} failed: {reply.error}"
+                self._written.pop((unit, role), None)
+                self._retry_at_ns = time.monotonic_ns() + max(self.stale_ns // 2, 20_000_000)
+                if reply.kind == ReplyKind.EXCEPTION:
+                    # a refused write is not retried every scan; the error stays visible
+                    self._written[(unit, role)] = raw
+                return
+
+    def _has_command(self) -> bool:
+        return False
+
+    def _reg_for(self, unit: int, role: str):  # type: ignore[no-untyped-def]
+        return self.profile.reg(role)
+
+    def _on_connect(self) -> None:
+        # the peer may have restarted: forget what it had, re-send setup and outputs
+        self._written.clear()
+        if self.profile.setup:
+            self.bus.submit(self._write_setup)
+        if self._desired:
+            self._queued = True
+            self.bus.submit(self._flush)
+
+    def _write_setup(self, link: ModbusLink) -> None:
+        for role, raw in self.profile.setup:
+            reg = self.profile.reg(role)
+            reply = link.write(self.unit, reg.address, reg.encode_raw(raw))
+            if not reply.ok:
+                self.write_error = f"setup {role} failed: {reply.error}"
+                return
+
+
+# -- encoder ---------------------------------------------------------------------------
+
+@dataclass(frozen=True, slots=True)
+class _EncState:
+    count: float = 0.0
+    t_ns: int = 0
+    raw: int = -1  # last accepted raw count (-1 = none yet)
+    rejected: int = 0
+    cand_raw: int = -1  # rejected sample that later samples may confirm as a new offset
+    cand_t: int = 0
+    cand_n: int = 0
+    note: str = ""
+
+
+class Encoder(ModbusDevice):
+    """Multi-turn wrap unwrapped into a continuous count; impossible jumps are refused."""
+
+    kind = "encoder"
+
+    def __init__(self, spec: DeviceSpec, bus: Bus, profile: Profile | None = None):
+        super().__init__(spec, bus, profile)
+        p = self.profile
+        self.wrap = int(p.param("counts_per_wrap"))
+        self.counts_per_mm = p.param("counts_per_turn") / p.param("perimeter_mm")
+        self.max_counts_per_ns = spec.max_speed_mm_s * self.counts_per_mm / 1e9
+        self._enc = _EncState()
+
+    def read_roles(self) -> list[str]:
+        return ["count"]
+
+    def _plausible(self, delta: float, dt_ns: int) -> bool:
+        return abs(delta) <= self.max_counts_per_ns * max(dt_ns, 0) * 1.25 + self.spec.jump_slack_counts
+
+    def _delta(self, raw: int, ref: int) -> int:
+        d = (raw - ref) % self.wrap
+        return d - self.wrap if d >= self.wrap // 2 else d
+
+    def on_block(self, index: int, reply: Reply) -> None:
+        if not reply.ok:
+            return
+        raw = self.profile.reg("count").decode_raw(reply.regs) % self.wrap
+        s = self._enc
+        t = reply.t_ns
+        if s.raw < 0:
+            self._enc = replace(s, count=float(raw), t_ns=t, raw=raw)
+            return
+        d = self._delta(raw, s.raw)
+        if self._plausible(d, t - s.t_ns):
+            self._enc = _EncState(s.count + d, t, raw, s.rejected)
+            return
+        # implausible: a glitch, or the count was re-based (zeroed, replaced encoder)
+        if s.cand_raw >= 0 and self._plausible(self._delta(raw, s.cand_raw), t - s.cand_t):
+            n = s.cand_n + 1
+            if n >= self.spec.rebase_after:
+                # keep the continuous count continuous: the new raw value is an offset
+                self._enc = _EncState(s.count, t, raw, s.rejected + 1,
+                                      note=f"count re-based after {n} consistent jumped samples")
+                return
+            self._enc = replace(s, rejected=s.rejected + 1, cand_raw=raw, cand_t=t, cand_n=n,
+                                note=f"jump of {d} counts rejected")
+        else:
+            self._enc = replace(s, rejected=s.rejected + 1, cand_raw=raw, cand_t=t, cand_n=1,
+                                note=f"jump of {d} counts rejected")
+
+    def snapshot(self, now_ns: int | None = None) -> EncoderIn:
+        health, err, _t = self.health(now_ns)
+        s = self._enc
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        if health == Health.OK and s.t_ns and now - s.t_ns > self.stale_ns:
+            health, err = Health.STALE, f"no accepted sample for {(now - s.t_ns) / 1e6:.0f} ms: {s.note}"
+        elif health == Health.OK and s.note:
+            err = s.note
+        return EncoderIn(count=s.count, t_ns=s.t_ns, health=health, rejected_jumps=s.rejected, error=err)
+
+    def zero(self) -> None:
+        """Zero the device count (the continuous count stays continuous: re-based)."""
+        if self.profile.has("zero"):
+            reg = self.profile.reg("zero")
+            value = reg.value_of("zero") if reg.values else 1
+            self.bus.submit(lambda link: link.write(self.unit, reg.address, reg.encode_raw(value)))
+
+
+# -- conveyor --------------------------------------------------------------------------
+
+class Conveyor(ModbusDevice):
+    kind = "conveyor"
+
+    def __init__(self, spec: DeviceSpec, bus: Bus, profile: Profile | None = None):
+        super().__init__(spec, bus, profile)
+        self.rated_hz = self.profile.param("rated_hz")
+        self._cmd = self.profile.reg("command")
+
+    def read_roles(self) -> list[str]:
+        return [r for r in ("fault", "output_freq", "status") if self.profile.has(r)]
+
+    def _has_command(self) -> bool:
+        return True
+
+    def apply(self, out: ConveyorOut) -> None:
+        sp = self.profile.reg("setpoint")
+        if not out.run:
+            self._set_desired(((self.unit, "command", self._cmd.value_of("stop")),))
+            return
+        pct = min(max(out.speed_pct, sp.minval if sp.minval is not None else 0.0),
+                  sp.maxval if sp.maxval is not None else 100.0)
+        cmd = self._cmd.value_of("run_forward" if out.forward else "run_reverse")
+        self._set_desired(((self.unit, "setpoint", sp.raw_of(pct)), (self.unit, "command", cmd)))
+
+    def snapshot(self, now_ns: int | None = None) -> ConveyorIn:
+        health, err, t = self.health(now_ns)
+        fault = self._raw("fault") or 0
+        freq = self._value("output_freq")
+        status = self._raw("status")
+        if status is not None:
+            name = self.profile.reg("status").name_of(status)
+            running = name in ("running_forward", "running_reverse")
+            forward = name != "running_reverse"
+        else:  # no status word: believe the last confirmed command and the output frequency
+            cmd = self._written.get((self.unit, "command"))
+            running = cmd is not None and cmd != self._cmd.value_of("stop") and (freq is None or freq > 0)
+            forward = cmd != self._cmd.value_of("run_reverse")
+        if fault and health in (Health.OK,):
+            name = self.profile.reg("fault").name_of(fault) if self.profile.has("fault") else ""
+            health, err = Health.ERROR, f"drive fault {fault}" + (f" ({name})" if name else "")
+        pct = 0.0 if freq is None else 100.0 * freq / self.rated_hz
+        return ConveyorIn(running=running, forward=forward, freq_pct=pct, fault_code=fault,
+                          t_ns=t, health=health, error=err)
+
+
+# -- gripper ---------------------------------------------------------------------------
+
+class Gripper(ModbusDevice):
+    kind = "gripper"
+
+    def read_roles(self) -> list[str]:
+        return [r for r in ("position", "moving", "holding", "fault") if self.profile.has(r)]
+
+    def _has_command(self) -> bool:
+        return True
+
+    def apply(self, out: GripperOut) -> None:
+        p = self.profile
+        if out.mode == GripperMode.IDLE:
+            return  # leave the gripper where it is
+        cmd = p.reg("command")
+        width = min(max(out.width_mm, 0.0), p.param("max_opening_mm"))
+        if out.mode == GripperMode.OPEN:
+            self._set_desired(((self.unit, "target", p.reg("target").raw_of(width)),
+                               (self.unit, "command", cmd.value_of("move"))))
+            return
+        force = min(max(out.force_n, 0.0), p.param("max_force_n"))
+        items = [(self.unit, "force", p.reg("force").raw_of(force))]
+        if p.has("push_limit"):
+            items.append((self.unit, "push_limit", p.reg("push_limit").raw_of(0.0)))
+        items.append((self.unit, "command", cmd.value_of("push")))
+        self._set_desired(items)
+
+    def snapshot(self, now_ns: int | None = None) -> GripperIn:
+        health, err, t = self.health(now_ns)
+        fault = self._raw("fault") or 0
+        if fault and health == Health.OK:
+            name = self.profile.reg("fault").name_of(fault)
+            health, err = Health.ERROR, f"gripper fault {fault}" + (f" ({name})" if name else "")
+        return GripperIn(position_mm=self._value("position") or 0.0,
+                         moving=bool(self._raw("moving") or 0), holding=bool(self._raw("holding") or 0),
+                         t_ns=t, health=health, error=err)
+
+
+# -- vacuum ----------------------------------------------------------------------------
+
+class Vacuum(ModbusDevice):
+    """Pressure from this unit; the valve possibly on another unit (the gripper's)."""
+
+    kind = "vacuum"
+
+    def __init__(self, spec: DeviceSpec, bus: Bus, profile: Profile | None = None):
+        self.valve_unit = spec.valve_unit or spec.unit
+        if spec.valve_unit:
+            self.valve_profile = load_profile(spec.valve_profile or "gripper-ref")
+        else:
+            self.valve_profile = None
+        super().__init__(spec, bus, profile)
+        vp = self.valve_profile or self.profile
+        if not vp.has("valve"):
+            raise ValueError(f"device {spec.name}: no valve register in profile {vp.name}")
+        self._valve = vp.reg("valve")
+        self._valve_state = _Block()
+        if self.valve_profile is not None:  # read the valve back from its own unit
+            bus.add_poll(Poll(self.valve_unit, self._valve.table, self._valve.address, 1,
+                              int(spec.poll_s * 1e9), self._on_valve))
+
+    def read_roles(self) -> list[str]:
+        return [r for r in ("pressure", "valve") if self.profile.has(r)]
+
+    def _on_valve(self, reply: Reply) -> None:
+        if reply.ok:
+            self._valve_state = _Block(reply.t_ns, reply.regs)
+        elif reply.kind == ReplyKind.EXCEPTION:
+            self._valve_state = replace(self._valve_state, error=f"{reply.error} reading valve "
+                                                                 f"unit {self.valve_unit}")
+
+    def _reg_for(self, unit: int, role: str):  # type: ignore[no-untyped-def]
+        return self._valve if role == "valve" else self.profile.reg(role)
+
+    def apply(self, valve_on: bool) -> None:
+        self._set_desired(((self.valve_unit, "valve", self._valve.value_of("on" if valve_on else "off")),))
+
+    def snapshot(self, now_ns: int | None = None) -> VacuumIn:
+        health, err, t = self.health(now_ns)
+        if self.valve_profile is not None:
+            vs = self._valve_state
+            raw = vs.regs[0] if vs.regs else None
+            if vs.error and health == Health.OK:
+                health, err = Health.ERROR, vs.error
+        else:
+            raw = self._raw("valve")
+        valve_on = raw is not None and self._valve.name_of(raw) == "on"
+        return VacuumIn(valve_on=valve_on, pressure_kpa=self._value("pressure") or 0.0,
+                        t_ns=t, health=health, error=err)
+
+
+# -- factory ---------------------------------------------------------------------------
+
+DEVICE_CLASSES: Mapping[str, type[ModbusDevice]] = {
+    "encoder": Encoder, "conveyor": Conveyor, "gripper": Gripper, "vacuum": Vacuum}
+
+
+@dataclass
+class ModbusIO:
+    buses: list[Bus] = field(default_factory=list)
+    devices: dict[str, ModbusDevice] = field(default_factory=dict)
+
+    def start(self) -> None:
+        for b in self.buses:
+            b.start()
+
+    def stop(self) -> None:
+        for b in self.buses:
+            b.stop()
+
+
+def build_modbus_devices(spec: Iterable[DeviceSpec]) -> tuple[list[Bus], dict[str, ModbusDevice]]:
+    """Devices with equal BusSpecs share one bus (one thread, one connection).
+
+    Poll order on a bus is the spec order with encoders first, so the encoder is read at
+    the start of every turn.  Buses are returned not started: call ``bus.start()``.
+    """
+    specs = sorted(spec, key=lambda s: 0 if s.kind == "encoder" else 1)
+    buses: dict[BusSpec, Bus] = {}
+    devices: dict[str, ModbusDevice] = {}
+    for s in specs:
+        if s.kind not in DEVICE_CLASSES:
+            raise ValueError(f"device {s.name}: unknown kind {s.kind!r}")
+        if s.name in devices:
+            raise ValueError(f"device name {s.name!r} used twice")
+        bus = buses.get(s.bus)
+        if bus is None:
+            bus = buses[s.bus] = Bus(s.bus)
+        devices[s.name] = DEVICE_CLASSES[s.kind](s, bus)
+    return list(buses.values()), devices
+
+
+__all__ = ["Conveyor", "DeviceSpec", "Encoder", "Gripper", "ModbusDevice", "ModbusIO", "Vacuum",
+           "build_modbus_devices"]

@@ -1,0 +1,267 @@
+"""Simulated Modbus peers: the plant's devices served by pymodbus over TCP and RTU (pty).
+
+One asyncio loop in a thread serves every unit of the reference cell (encoder 10, drive 6,
+gripper 2, vacuum 3) with the same profiles the drivers use:
+
+* Modbus TCP on loopback (port 0 = any free port; the bound address is reported);
+* Modbus RTU over a pseudo-terminal: two pty pairs joined by a "cable" thread that delays
+  each chunk by its wire time at the configured baud rate (a pty itself has no baud rate),
+  so the RTU client sees real serial framing and realistic timing.
+
+Fault injection for tests: :meth:`DevicesHandle.freeze` (a unit, or all, stops answering)
+and :meth:`DevicesHandle.inject_exception` (a unit answers with a Modbus exception code).
+The plant's own faults (drive fault, encoder jump) are on :class:`~cell.sim.plant_devices.Plant`.
+"""
+from __future__ import annotations
+
+import asyncio
+import os
+import select
+import threading
+import time
+import tty
+from dataclasses import dataclass, field
+from typing import Sequence
+
+from pymodbus.constants import ExcCodes
+from pymodbus.framer import FramerType
+from pymodbus.server import ModbusSerialServer, ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+
+from cell.io.profile import Profile, Register, load_profile  # pure config schema, no drivers
+from cell.sim.plant_devices import Plant
+
+REFERENCE_PEERS: tuple[tuple[str, int], ...] = (
+    ("encoder-ref", 10), ("vfd-ref", 6), ("gripper-ref", 2), ("vacuum-ref", 3))
+
+
+@dataclass
+class _Faults:
+    frozen_all: bool = False
+    frozen: set[int] = field(default_factory=set)
+    exceptions: dict[int, int] = field(default_factory=dict)
+
+    def is_frozen(self, unit: int) -> bool:
+        return self.frozen_all or unit in self.frozen
+
+
+def _sim_device(unit: int, profile: Profile, plant: Plant, faults: _Faults, realtime: bool) -> SimDevice:
+    regs = sorted(profile.registers.values(), key=lambda r: r.address)
+    data = [SimData(r.address, count=r.count, values=0, datatype=DataType.REGISTERS,
+                    readonly=not r.writable) for r in regs]
+    kind = profile.kind
+
+    async def action(fc: int, start: int, address: int, count: int,
+                     registers: list[int], set_values: list[int] | list[bool] | None) -> ExcCodes | None:
+        code = faults.exceptions.get(unit)
+        if code:
+            return ExcCodes(code)
+        if realtime:
+            plant.advance(time.monotonic_ns())
+        end = address + count
+        touched: list[Register] = [r for r in regs if r.address < end and r.address + r.count > address]
+        if set_values is None:
+            for r in touched:
+                value = plant.read(kind, r.name)
+                words = r.encode_raw(r.value_of(value) if isinstance(value, str) else r.raw_of(float(value)))
+                off = r.address - start
+                registers[off:off + r.count] = words
+            return None
+        for r in touched:
+            if r.address < address or r.address + r.count > end:
+                return ExcCodes.ILLEGAL_ADDRESS  # half of a 32-bit value
+            words = [int(v) for v in set_values[r.address - address:r.address - address + r.count]]
+            raw = r.decode_raw(words)
+            value: float | int | str = (r.name_of(raw) or raw) if r.values else raw * r.scale
+            if not plant.write(kind, r.name, value):
+                return ExcCodes.ILLEGAL_VALUE
+        return None
+
+    return SimDevice(unit, simdata=data, action=action)
+
+
+class PtyCable:
+    """Two pty pairs joined back to back: ``server_path`` <-> ``client_path``.
+
+    Each chunk is delivered after its wire time (10 bits per byte at ``baud``), one
+    direction at a time per line, like a half-duplex RS485 pair.  ``baud`` 0 = no delay.
+    """
+
+    def __init__(self, baud: int = 38400):
+        self.baud = baud
+        self._ma, self._sa = os.openpty()
+        self._mb, self._sb = os.openpty()
+        for fd in (self._sa, self._sb):
+            tty.setraw(fd)  # no echo / line editing before pyserial opens it
+        self.server_path = os.ttyname(self._sa)
+        self.client_path = os.ttyname(self._sb)
+        self._stop = threading.Event()
+        self._free_at = [0.0, 0.0]
+        self._thread = threading.Thread(target=self._run, name="pty cable", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        pair = {self._ma: self._mb, self._mb: self._ma}
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select(list(pair), [], [], 0.05)
+            except (OSError, ValueError):
+                return
+            for fd in ready:
+                try:
+                    data = os.read(fd, 4096)
+                except OSError:
+                    continue
+                if not data:
+                    continue
+                if self.baud:
+                    i = 0 if fd == self._ma else 1
+                    start = max(time.monotonic(), self._free_at[i])
+                    done = start + len(data) * 10.0 / self.baud
+                    self._free_at[i] = done
+                    delay = done - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                try:
+                    os.write(pair[fd], data)
+                except OSError:
+                    pass
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        for fd in (self._ma, self._sa, self._mb, self._sb):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+@dataclass
+class DevicesHandle:
+    tcp_address: tuple[str, int] | None
+    rtu_path: str | None  # the client end of the pty cable
+    units: dict[int, str]  # unit id -> profile name
+    _loop: asyncio.AbstractEventLoop
+    _thread: threading.Thread
+    _servers: list
+    _cable: PtyCable | None
+    _faults: _Faults
+
+    def freeze(self, units: Sequence[int] | None = None, on: bool = True) -> None:
+        """Stop answering (requests are swallowed) for ``units``, or every unit if None."""
+        if units is None:
+            self._faults.frozen_all = on
+            if not on:
+                self._faults.frozen.clear()
+        elif on:
+            self._faults.frozen.update(units)
+        else:
+            self._faults.frozen.difference_update(units)
+
+    def inject_exception(self, unit: int, code: int | None) -> None:
+        """Answer every request to ``unit`` with Modbus exception ``code`` (None = stop)."""
+        if code:
+            self._faults.exceptions[unit] = int(code)
+        else:
+            self._faults.exceptions.pop(unit, None)
+
+    def describe(self) -> dict[str, str]:
+        out: dict[str, str] = {}
+        if self.tcp_address:
+            out["modbus"] = f"{self.tcp_address[0]}:{self.tcp_address[1]}"
+        if self.rtu_path:
+            out["rtu"] = self.rtu_path
+        return out
+
+    def stop(self) -> None:
+        async def _shutdown() -> None:
+            for srv in self._servers:
+                try:
+                    await srv.shutdown()
+                except Exception:
+                    pass
+        if self._thread.is_alive():
+            fut = asyncio.run_coroutine_threadsafe(_shutdown(), self._loop)
+            try:
+                fut.result(2.0)
+            except Exception:
+                pass
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(2.0)
+        if self._cable is not None:
+            self._cable.close()
+
+
+def _unit_of(framer: FramerType):  # type: ignore[no-untyped-def]
+    if framer == FramerType.SOCKET:
+        return lambda data: data[6] if len(data) > 6 else -1
+    return lambda data: data[0] if data else -1
+
+
+def serve_devices(plant: Plant, host: str = "127.0.0.1", port: int = 0, rtu: bool = True, *,
+                  baud: int = 38400, realtime: bool = True,
+                  peers: Sequence[tuple[str, int]] = REFERENCE_PEERS) -> DevicesHandle:
+    """Start the simulated peers in a background thread; returns once they listen.
+
+    ``peers`` are (profile name or path, unit id).  ``realtime`` advances the plant to
+    ``time.monotonic_ns()`` before each request (live runs); a lockstep world passes False
+    and calls ``plant.advance`` itself.
+    """
+    faults = _Faults()
+    profiles = [(load_profile(name), unit) for name, unit in peers]
+    cable = PtyCable(baud) if rtu else None
+    loop = asyncio.new_event_loop()
+    started = threading.Event()
+    servers: list = []
+    result: dict[str, object] = {}
+
+    def trace(framer: FramerType):  # type: ignore[no-untyped-def]
+        unit_of = _unit_of(framer)
+
+        def trace_packet(sending: bool, data: bytes) -> bytes:
+            if sending and faults.is_frozen(unit_of(data)):
+                return b""  # swallow the answer: the peer "stopped answering"
+            return data
+        return trace_packet
+
+    async def _start() -> None:
+        devs = lambda: [_sim_device(u, p, plant, faults, realtime) for p, u in profiles]  # noqa: E731
+        tcp = ModbusTcpServer(devs(), address=(host, port), trace_packet=trace(FramerType.SOCKET))
+        await tcp.serve_forever(background=True)
+        servers.append(tcp)
+        sock = tcp.transport.sockets[0]  # type: ignore[union-attr]
+        result["tcp"] = sock.getsockname()[:2]
+        if cable is not None:
+            ser = ModbusSerialServer(devs(), port=cable.server_path, baudrate=baud,
+                                     trace_packet=trace(FramerType.RTU))
+            await ser.serve_forever(background=True)
+            servers.append(ser)
+
+    def _run() -> None:
+        asyncio.set_event_loop(loop)
+        try:
+            loop.run_until_complete(_start())
+        except Exception as exc:  # report to the caller instead of dying silently
+            result["error"] = exc
+            started.set()
+            return
+        started.set()
+        loop.run_forever()
+        loop.close()
+
+    thread = threading.Thread(target=_run, name="sim modbus peers", daemon=True)
+    thread.start()
+    started.wait(10.0)
+    if "error" in result or "tcp" not in result:
+        if cable is not None:
+            cable.close()
+        raise RuntimeError(f"simulated Modbus peers failed to start: {result.get('error', 'timeout')}")
+    addr = result["tcp"]
+    return DevicesHandle(tcp_address=(str(addr[0]), int(addr[1])),  # type: ignore[index]
+                         rtu_path=cable.client_path if cable else None,
+                         units={u: p.name for p, u in profiles}, _loop=loop, _thread=thread,
+                         _servers=servers, _cable=cable, _faults=faults)
+
+
+__all__ = ["DevicesHandle", "PtyCable", "REFERENCE_PEERS", "serve_devices"]
