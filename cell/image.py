@@ -141,7 +141,7 @@ class InputImage:
     vision: VisionIn = VisionIn()
     detections: tuple[Detection, ...] = ()  # new since the last scan
     commands: tuple[Command, ...] = ()  # new since the last scan
-    recipes_generation: int = 0  # bumped when a validated reload is waiting
+    watchdog_trips: int = 0  # cumulative stalls seen by the scan engine's watchdog
 
 
 class RobotOp(enum.Enum):

@@ -1,0 +1,114 @@
+"""``cell bench scan``: the real scan engine and the real step, timed on this host."""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import platform
+import time
+from dataclasses import replace
+from typing import Callable
+
+from cell.config import Config, load_config
+from cell.control import Controller, Planner
+from cell.cycle import ScanEngine, apply_realtime
+from cell.image import Command, CommandKind, InputImage, OutputImage
+from cell.simio import SimulatedIO
+
+
+def _burn(stop: "mp.synchronize.Event") -> None:  # type: ignore[name-defined]
+    """A CPU-bound stand-in for the vision worker: image-sized numpy work, no sleeping."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 255, (600, 800, 3), dtype=np.uint8)
+    while not stop.is_set():
+        g = frame.astype(np.float32).mean(axis=2)
+        _ = (g > g.mean()).sum()
+
+
+def make_planner(cfg: Config, n_targets: int) -> Planner:
+    try:
+        from cell.runtime import build_planner
+        return build_planner(cfg, None, synthetic_targets=n_targets)
+    except ImportError:
+        from cell.bench.synthetic import SyntheticPlanner
+        return SyntheticPlanner(cfg, n_targets)
+
+
+def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt: int = 0,
+                   cpus: tuple[int, ...] = (), targets: int = 50) -> dict[str, object]:
+    planner = make_planner(cfg, targets)
+    ctl = Controller(cfg, planner, calibrated=True)
+    io = SimulatedIO(belt_mm_s=cfg.belt.nominal_speed_mm_s, counts_per_mm=cfg.belt.counts_per_mm)
+    feed: Callable[[int], tuple] = getattr(planner, "feed", lambda now: ())
+    started = [False]
+
+    def read() -> InputImage:
+        now = time.monotonic_ns()
+        io.advance(now)
+        inp = io.read(feed(now))
+        if not started[0]:
+            started[0] = True
+            inp = replace(inp, commands=(Command(CommandKind.START),))
+        return inp
+
+    def write(out: OutputImage) -> None:
+        io.write(out)
+
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
+    worker = None
+    if load:
+        worker = ctx.Process(target=_burn, args=(stop,), daemon=True)
+        worker.start()
+        time.sleep(0.5)
+    notes = apply_realtime(rt, cpus)
+    engine = ScanEngine(int(period_ms * 1e6), read, ctl.step, write, window=max(1000, int(seconds * 1000 / period_ms)),
+                        watchdog_ns=cfg.timing.watchdog_ms * 1_000_000, gc_slack_ns=int(cfg.timing.gc_slack_ms * 1e6))
+    try:
+        stats = engine.run(duration_ns=int(seconds * 1e9))
+    finally:
+        stop.set()
+        if worker is not None:
+            worker.join(timeout=2.0)
+            if worker.is_alive():
+                worker.terminate()
+    d = stats.as_dict()
+    d.update({"load": load, "targets": planner.target_count(), "state": ctl.cell.state,
+              "picks": ctl.picks_ok + ctl.picks_failed, "rt_priority": rt if not notes else 0,
+              "notes": notes, "host": f"{platform.node()} {os.cpu_count()} cores {platform.machine()}",
+              "planner": type(planner).__name__})
+    return d
+
+
+def main(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config)
+    d = run_scan_bench(cfg, args.period_ms, args.seconds, args.load, args.rt, tuple(args.cpu or ()), args.targets)
+    if args.json:
+        print(json.dumps(d))
+        return 0
+    la, sc = d["lateness_us"], d["scan_us"]
+    print(f"scan benchmark on {d['host']} ({'with' if args.load else 'without'} load, {d['targets']} targets, "
+          f"{d['planner']}, state {d['state']})")
+    print(f"  period        {d['period_ms']:.3f} ms   cycles {d['cycles']}")
+    print(f"  lateness  µs  p50 {la['p50']:8.1f}  p99 {la['p99']:8.1f}  p99.9 {la['p999']:8.1f}  max {la['max']:8.1f}")
+    print(f"  scan      µs  p50 {sc['p50']:8.1f}  p99 {sc['p99']:8.1f}  max {sc['max']:8.1f}")
+    print(f"  overruns      {d['overruns']}  (rate {d['overrun_rate']:.2e})")
+    for n in d["notes"]:
+        print(f"  note: {n}")
+    return 0
+
+
+def register_bench(bench: argparse._SubParsersAction) -> None:
+    p = bench.add_parser("scan", help="time the scan engine with the real step on this host")
+    p.add_argument("--config", default="cell.yaml")
+    p.add_argument("--period-ms", type=float, default=2.0)
+    p.add_argument("--seconds", type=float, default=30.0)
+    p.add_argument("--load", action="store_true", help="run a CPU-bound process standing in for vision")
+    p.add_argument("--rt", type=int, default=0, help="SCHED_FIFO priority for the scan (0 = off)")
+    p.add_argument("--cpu", type=int, action="append", help="pin the scan to this CPU (repeatable)")
+    p.add_argument("--targets", type=int, default=50)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=main)

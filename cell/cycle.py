@@ -1,0 +1,255 @@
+"""The scan engine: fixed period, absolute deadlines, read → step → write, statistics, watchdog.
+
+Deadlines are absolute (``next += period``); the engine sleeps to just before the deadline and
+spins the last few tens of microseconds, so lateness stays small without burning a core.
+An overrun skips the missed periods and counts them (ros2_control style) instead of running
+catch-up scans.  A watchdog thread notices a scan that has not finished within the limit and
+calls ``on_stall`` (which puts the outputs into a safe state through the drivers) — the next
+scan sees the trip as an input and faults the cell.  Garbage collection is frozen after
+start-up and generation 0 is collected only when a scan leaves enough slack.
+"""
+from __future__ import annotations
+
+import ctypes
+import gc
+import os
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from cell.image import InputImage, OutputImage
+
+ReadFn = Callable[[], InputImage]
+StepFn = Callable[[InputImage, int], OutputImage]
+WriteFn = Callable[[OutputImage], None]
+
+_PR_SET_TIMERSLACK = 29
+_SPIN_NS = 120_000  # spin this close to the deadline instead of trusting the sleep
+
+
+@dataclass(frozen=True)
+class Percentiles:
+    p50: float
+    p99: float
+    p999: float
+    max: float
+
+
+@dataclass(frozen=True)
+class ScanStatistics:
+    period_ms: float
+    cycles: int
+    overruns: int  # scans skipped because a deadline was missed by a whole period or more
+    overrun_rate: float
+    lateness_us: Percentiles
+    scan_us: Percentiles
+    wake_us: Percentiles  # time from the end of the sleep to the deadline (spin length)
+    watchdog_trips: int
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "period_ms": self.period_ms, "cycles": self.cycles, "overruns": self.overruns,
+            "overrun_rate": self.overrun_rate,
+            "lateness_us": {"p50": self.lateness_us.p50, "p99": self.lateness_us.p99,
+                            "p999": self.lateness_us.p999, "max": self.lateness_us.max},
+            "scan_us": {"p50": self.scan_us.p50, "p99": self.scan_us.p99, "max": self.scan_us.max},
+            "watchdog_trips": self.watchdog_trips,
+        }
+
+
+class RollingStats:
+    """Lateness and scan duration of the last ``window`` scans (preallocated, no allocation per scan)."""
+
+    def __init__(self, window: int, period_ns: int):
+        self.window = window
+        self.period_ns = period_ns
+        self.lateness = np.zeros(window, dtype=np.int64)
+        self.duration = np.zeros(window, dtype=np.int64)
+        self.wake = np.zeros(window, dtype=np.int64)
+        self.n = 0
+        self.overruns = 0
+        self.watchdog_trips = 0
+        self.max_lateness = 0
+        self.max_duration = 0
+
+    def add(self, lateness_ns: int, duration_ns: int, wake_ns: int) -> None:
+        i = self.n % self.window
+        self.lateness[i] = lateness_ns
+        self.duration[i] = duration_ns
+        self.wake[i] = wake_ns
+        self.n += 1
+        if lateness_ns > self.max_lateness:
+            self.max_lateness = lateness_ns
+        if duration_ns > self.max_duration:
+            self.max_duration = duration_ns
+
+    def snapshot(self, all_time_max: bool = True) -> ScanStatistics:
+        k = min(self.n, self.window)
+
+        def pct(a: np.ndarray, mx: int) -> Percentiles:
+            if k == 0:
+                return Percentiles(0.0, 0.0, 0.0, 0.0)
+            v = a[:k] / 1e3
+            p = np.percentile(v, [50, 99, 99.9])
+            return Percentiles(float(p[0]), float(p[1]), float(p[2]), float(mx / 1e3 if all_time_max else v.max()))
+
+        total = self.n + self.overruns
+        return ScanStatistics(
+            period_ms=self.period_ns / 1e6, cycles=self.n, overruns=self.overruns,
+            overrun_rate=(self.overruns / total) if total else 0.0,
+            lateness_us=pct(self.lateness, self.max_lateness), scan_us=pct(self.duration, self.max_duration),
+            wake_us=pct(self.wake, int(self.wake[:k].max()) if k else 0), watchdog_trips=self.watchdog_trips)
+
+
+class Watchdog:
+    """Trips when a scan runs longer than ``limit_ns``; calls ``on_stall`` from its own thread."""
+
+    def __init__(self, limit_ns: int, on_stall: Callable[[], None], clock: Callable[[], int] = time.monotonic_ns):
+        self.limit_ns = limit_ns
+        self.on_stall = on_stall
+        self.clock = clock
+        self.scan_started = 0  # 0 = no scan in progress
+        self.trips = 0
+        self._tripped_scan = -1
+        self._scan_no = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="scan-watchdog", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)
+
+    def begin(self, now: int) -> None:
+        self._scan_no += 1
+        self.scan_started = now
+
+    def end(self) -> None:
+        self.scan_started = 0
+
+    def _loop(self) -> None:
+        interval = max(self.limit_ns / 4e9, 0.001)
+        while not self._stop.wait(interval):
+            started = self.scan_started
+            if started and self.clock() - started > self.limit_ns and self._tripped_scan != self._scan_no:
+                self._tripped_scan = self._scan_no
+                self.trips += 1
+                try:
+                    self.on_stall()
+                except Exception:  # noqa: BLE001 - the watchdog must survive a failing handler
+                    pass
+
+
+def set_timer_slack(ns: int = 1000) -> bool:
+    """Ask the kernel for precise sleeps (default slack is 50 µs); False if refused."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def apply_realtime(priority: int, cpus: tuple[int, ...]) -> list[str]:
+    """Best-effort SCHED_FIFO and CPU affinity; returns log lines for what was refused."""
+    notes: list[str] = []
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+        except (OSError, ValueError) as exc:
+            notes.append(f"CPU affinity {list(cpus)} refused: {exc}")
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, AttributeError) as exc:
+            notes.append(f"real-time priority {priority} refused: {exc} (needs CAP_SYS_NICE or LimitRTPRIO)")
+    return notes
+
+
+class ScanEngine:
+    """Runs ``read → step → write`` every ``period_ns`` until :meth:`request_stop`."""
+
+    def __init__(self, period_ns: int, read: ReadFn, step: StepFn, write: WriteFn, *,
+                 window: int = 5000, watchdog_ns: int = 100_000_000,
+                 on_stall: Callable[[], None] | None = None,
+                 slack: Callable[[int], None] | None = None, gc_slack_ns: int = 1_000_000,
+                 clock: Callable[[], int] = time.monotonic_ns):
+        self.period_ns = period_ns
+        self.read = read
+        self.step = step
+        self.write = write
+        self.clock = clock
+        self.stats = RollingStats(window, period_ns)
+        self.watchdog = Watchdog(watchdog_ns, on_stall or (lambda: None), clock)
+        self.slack = slack  # called after each scan with the ns left to the next deadline
+        self.gc_slack_ns = gc_slack_ns
+        self._stop = threading.Event()
+        self.running = False
+        self.last_scan_end_ns = 0
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop.is_set()
+
+    def run(self, max_cycles: int | None = None, duration_ns: int | None = None) -> ScanStatistics:
+        clock, period, stats = self.clock, self.period_ns, self.stats
+        set_timer_slack()
+        gc.collect()
+        gc.freeze()  # everything built at start-up is immortal for the collector
+        gc.disable()  # generation 0 only in slack, below
+        self.watchdog.start()
+        self.running = True
+        start = clock()
+        deadline = start + period
+        end = start + duration_ns if duration_ns else None
+        try:
+            while not self._stop.is_set():
+                woke = self._wait_until(deadline)
+                t0 = clock()
+                lateness = t0 - deadline
+                if lateness >= period:  # missed whole periods: skip them, count them
+                    missed = lateness // period
+                    stats.overruns += int(missed)
+                    deadline += missed * period
+                    lateness = t0 - deadline
+                self.watchdog.begin(t0)
+                out = self.step(self.read(), t0)
+                self.write(out)
+                t1 = clock()
+                self.watchdog.end()
+                stats.watchdog_trips = self.watchdog.trips
+                stats.add(lateness, t1 - t0, deadline - woke if woke < deadline else 0)
+                self.last_scan_end_ns = t1
+                deadline += period
+                left = deadline - clock()
+                if left > self.gc_slack_ns:
+                    gc.collect(0)
+                if self.slack is not None:
+                    self.slack(deadline - clock())
+                if (max_cycles is not None and stats.n >= max_cycles) or (end is not None and t1 >= end):
+                    break
+        finally:
+            self.running = False
+            self.watchdog.stop()
+            gc.enable()
+            gc.unfreeze()
+        return stats.snapshot()
+
+    def _wait_until(self, deadline: int) -> int:
+        """Sleep until shortly before ``deadline``, then spin; returns when the sleep ended."""
+        clock = self.clock
+        left = deadline - clock()
+        if left > _SPIN_NS:
+            time.sleep((left - _SPIN_NS) / 1e9)
+        woke = clock()
+        while clock() < deadline:
+            pass
+        return woke

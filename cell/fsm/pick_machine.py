@@ -1,0 +1,325 @@
+"""The pick state machine: one robot, one object at a time.
+
+idle → approach (above the intercept point) → descend (tracking the belt) → grasp (tool per
+recipe) → verify (finger position / vacuum) → lift (still held?) → place (over the bin) →
+release → idle.  A failure on the way goes to ``retreat`` (tool open, back to travel height)
+and ends the pick with its reason.  Every state has a deadline compared with the scan's
+``now``; every exit has a reason that reaches the statistics through a ``pick.done`` event.
+
+The machine is driven by :meth:`PickMachine.update`, called once per scan with the input
+image; it returns what the robot and the tool should do.  It is pure: no I/O, no clock.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+from transitions import Machine
+
+from cell.image import (Event, GripperMode, GripperOut, InputImage, RobotCommand, RobotOp)
+
+
+class PickState(str, enum.Enum):
+    IDLE = "idle"
+    APPROACH = "approach"
+    DESCEND = "descend"
+    GRASP = "grasp"
+    VERIFY = "verify"
+    LIFT = "lift"
+    PLACE = "place"
+    RELEASE = "release"
+    RETREAT = "retreat"
+
+
+class PickResult(str, enum.Enum):
+    OK = "ok"
+    EMPTY_GRASP = "empty_grasp"  # fingers closed on nothing
+    NO_VACUUM = "no_vacuum"  # vacuum never reached the weakest acceptable level
+    DROPPED = "dropped"  # held after the grasp, lost during lift or transfer
+    OUT_OF_WINDOW = "out_of_window"  # the object left the pick window before the grasp
+    UNREACHABLE = "unreachable"  # the robot refused the move (workspace)
+    TIMEOUT = "timeout"  # a state overran its deadline
+    ABORTED = "aborted"  # stop, fault or e-stop during the pick
+
+
+#: Flange (x, y) of the object to follow at a given time (ns) — from the belt tracker.
+TrackFn = Callable[[int], tuple[float, float]]
+
+
+@dataclass(frozen=True)
+class PickJob:
+    """Everything one pick needs, resolved from the target, its recipe and the calibration."""
+
+    target_id: int
+    category: str
+    tool: str  # gripper | suction
+    track: TrackFn  # flange xy over the object at time t (tool offset already applied)
+    yaw_deg: float  # flange rotation for the grasp
+    grasp_z: float  # flange z at the grasp
+    travel_z: float  # flange z for travel over the belt and for the approach
+    bin_xyz: tuple[float, float, float]  # flange position over the bin
+    window_end_ns: int  # the object leaves the reach of the robot here
+    opening_mm: float = 130.0
+    force_n: float = 13.0
+    close_ms: float = 300.0
+    weakest_kpa: float = -60.0
+    suction_timeout_ms: float = 600.0
+    suction_dwell_ms: float = 200.0
+    release_ms: float = 150.0
+    speed_scale: float = 1.0
+    lead_ms: float = 0.0  # aim this far ahead of the object to cancel servo lag
+    bin_name: str = ""
+
+
+@dataclass(frozen=True)
+class PickTuning:
+    travel_speed_pct: float = 100.0
+    approach_speed_pct: float = 60.0
+    reach_tol_mm: float = 3.0  # position error that counts as "arrived"
+    grasp_tol_mm: float = 2.0
+    state_timeout_ms: float = 4000.0
+    empty_below_mm: float = 8.0  # finger opening below this = nothing between the fingers
+    lift_check_ms: float = 60.0  # wait this long at travel height before judging "still held"
+
+
+@dataclass
+class PickOutcome:
+    target_id: int
+    category: str
+    tool: str
+    result: PickResult
+    reason: str
+    t_start_ns: int
+    t_end_ns: int
+    phases_ms: dict[str, float] = field(default_factory=dict)
+    grasp_xyz: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    bin_name: str = ""
+
+
+_FLOW = [
+    ("begin", PickState.IDLE, PickState.APPROACH),
+    ("arrived", PickState.APPROACH, PickState.DESCEND),
+    ("touched", PickState.DESCEND, PickState.GRASP),
+    ("actuated", PickState.GRASP, PickState.VERIFY),
+    ("held", PickState.VERIFY, PickState.LIFT),
+    ("lifted", PickState.LIFT, PickState.PLACE),
+    ("over_bin", PickState.PLACE, PickState.RELEASE),
+    ("released", PickState.RELEASE, PickState.IDLE),
+    ("retreated", PickState.RETREAT, PickState.IDLE),
+]
+
+
+class PickMachine:
+    state: str  # set by transitions
+
+    def __init__(self, tuning: PickTuning):
+        self.tuning = tuning
+        self.job: PickJob | None = None
+        self.entered_ns = 0
+        self.started_ns = 0
+        self.phases: dict[str, float] = {}
+        self.failure: tuple[PickResult, str] | None = None
+        self.outcome: PickOutcome | None = None  # set when a pick ends, cleared by the caller
+        self._seq = 0
+        self._gripper = GripperOut(GripperMode.OPEN, 130.0, 0.0)
+        self._valve = False
+        self._grasp_xyz = (math.nan, math.nan, math.nan)
+        self._last_move: tuple[float, float, float, float] | None = None
+        self._machine = Machine(model=self, states=[s.value for s in PickState],
+                                initial=PickState.IDLE.value, auto_transitions=False)
+        for trig, src, dst in _FLOW:
+            self._machine.add_transition(trig, src.value, dst.value)
+        busy = [s.value for s in PickState if s not in (PickState.IDLE, PickState.RETREAT)]
+        self._machine.add_transition("fail", busy, PickState.RETREAT.value)
+
+    # -- public --------------------------------------------------------------------------
+    @property
+    def current(self) -> PickState:
+        return PickState(self.state)
+
+    @property
+    def busy(self) -> bool:
+        return self.current is not PickState.IDLE
+
+    @property
+    def gripper(self) -> GripperOut:
+        return self._gripper
+
+    @property
+    def valve(self) -> bool:
+        return self._valve
+
+    def start(self, job: PickJob, now_ns: int, seq: int) -> None:
+        self.job = job
+        self._seq = seq
+        self.started_ns = now_ns
+        self.phases = {}
+        self.failure = None
+        self._last_move = None
+        self._grasp_xyz = (math.nan, math.nan, math.nan)
+        self._gripper = GripperOut(GripperMode.OPEN, job.opening_mm, 0.0) if job.tool == "gripper" \
+            else GripperOut(GripperMode.OPEN, 130.0, 0.0)
+        self._valve = False
+        self._enter("begin", now_ns)
+
+    def abort(self, now_ns: int, reason: str) -> None:
+        """Stop, fault or e-stop: end the pick now, tool released (the scan halts the robot)."""
+        if self.busy and self.job is not None:
+            self._finish(now_ns, PickResult.ABORTED, reason)
+        self._machine.set_state(PickState.IDLE.value)
+        self._gripper = GripperOut(GripperMode.OPEN, 130.0, 0.0)
+        self._valve = False
+
+    def update(self, inp: InputImage, now_ns: int) -> tuple[RobotCommand, ...]:
+        """Advance one scan; returns the robot requests for this scan."""
+        job = self.job
+        if job is None or not self.busy:
+            return ()
+        st = self.current
+        t = self.tuning
+        rb = inp.robot
+        if rb.refused and self._refused_before is not None and rb.refused > self._refused_before:
+            return self._fail(now_ns, PickResult.UNREACHABLE, "the robot driver refused a move outside the workspace")
+        if now_ns - self.entered_ns > t.state_timeout_ms * 1e6 and st is not PickState.RETREAT:
+            return self._fail(now_ns, PickResult.TIMEOUT, f"{st.value} took longer than {t.state_timeout_ms:g} ms")
+        pos = (rb.x, rb.y, rb.z)
+        travel = t.travel_speed_pct * job.speed_scale
+        if st is PickState.APPROACH:
+            if now_ns > job.window_end_ns:
+                return self._fail(now_ns, PickResult.OUT_OF_WINDOW, "the object left the pick window during the approach")
+            x, y = job.track(now_ns + int(job.lead_ms * 1e6))
+            cmds = self._move(x, y, job.travel_z, job.yaw_deg, travel)
+            if _dist(pos, (x, y, job.travel_z)) < max(t.reach_tol_mm, 8.0):
+                self._enter("arrived", now_ns)
+            return cmds
+        if st is PickState.DESCEND:
+            if now_ns > job.window_end_ns:
+                return self._fail(now_ns, PickResult.OUT_OF_WINDOW, "the object left the pick window during the descent")
+            x, y = job.track(now_ns + int(job.lead_ms * 1e6))
+            cmds = self._move(x, y, job.grasp_z, job.yaw_deg, t.approach_speed_pct * job.speed_scale)
+            tx, ty = job.track(now_ns)
+            if abs(rb.z - job.grasp_z) < t.grasp_tol_mm and math.hypot(rb.x - tx, rb.y - ty) < t.reach_tol_mm:
+                self._grasp_xyz = (rb.x, rb.y, rb.z)
+                if job.tool == "gripper":
+                    self._gripper = GripperOut(GripperMode.CLOSE, 0.0, job.force_n)
+                else:
+                    self._valve = True
+                self._enter("touched", now_ns)
+            return cmds
+        if st is PickState.GRASP:
+            x, y = job.track(now_ns + int(job.lead_ms * 1e6))
+            cmds = self._move(x, y, job.grasp_z, job.yaw_deg, t.approach_speed_pct * job.speed_scale)
+            dwell = now_ns - self.entered_ns
+            if job.tool == "gripper":
+                if dwell >= job.close_ms * 1e6 and inp.gripper.t_ns >= self.entered_ns + int(job.close_ms * 1e6) \
+                        and not inp.gripper.moving:
+                    self._enter("actuated", now_ns)
+            else:
+                strong = inp.vacuum.pressure_kpa <= job.weakest_kpa and inp.vacuum.t_ns > self.entered_ns
+                if strong and dwell >= job.suction_dwell_ms * 1e6:
+                    self._enter("actuated", now_ns)
+                elif dwell >= job.suction_timeout_ms * 1e6:
+                    return self._fail(now_ns, PickResult.NO_VACUUM,
+                                      f"vacuum reached only {inp.vacuum.pressure_kpa:.1f} kPa "
+                                      f"(needs {job.weakest_kpa:g}) within {job.suction_timeout_ms:g} ms")
+            return cmds
+        if st is PickState.VERIFY:
+            if not self._holding(inp):
+                if job.tool == "gripper":
+                    return self._fail(now_ns, PickResult.EMPTY_GRASP,
+                                      f"fingers closed to {inp.gripper.position_mm:.1f} mm: nothing between them")
+                return self._fail(now_ns, PickResult.NO_VACUUM, f"vacuum lost: {inp.vacuum.pressure_kpa:.1f} kPa")
+            self._enter("held", now_ns)
+            return self._move(rb.x, rb.y, job.travel_z, job.yaw_deg, travel)
+        if st is PickState.LIFT:
+            cmds = self._move(self._last_move[0] if self._last_move else rb.x,
+                              self._last_move[1] if self._last_move else rb.y, job.travel_z, job.yaw_deg, travel)
+            if abs(rb.z - job.travel_z) < t.reach_tol_mm and now_ns - self.entered_ns >= t.lift_check_ms * 1e6:
+                if not self._holding(inp):
+                    return self._fail(now_ns, PickResult.DROPPED, "object lost during the lift")
+                self._enter("lifted", now_ns)
+            return cmds
+        if st is PickState.PLACE:
+            bx, by, bz = job.bin_xyz
+            cmds = self._move(bx, by, bz, job.yaw_deg, travel)
+            if _dist(pos, job.bin_xyz) < t.reach_tol_mm:
+                if not self._holding(inp):
+                    return self._fail(now_ns, PickResult.DROPPED, "object lost on the way to the bin")
+                self._gripper = GripperOut(GripperMode.OPEN, job.opening_mm if job.tool == "gripper" else 130.0, 0.0)
+                self._valve = False
+                self._enter("over_bin", now_ns)
+            return cmds
+        if st is PickState.RELEASE:
+            if now_ns - self.entered_ns >= job.release_ms * 1e6:
+                self._enter("released", now_ns)
+                self._finish(now_ns, PickResult.OK, "placed in bin")
+            return ()
+        if st is PickState.RETREAT:
+            cmds = self._move(rb.x if self._last_move is None else self._last_move[0],
+                              rb.y if self._last_move is None else self._last_move[1], job.travel_z, job.yaw_deg, travel)
+            if abs(rb.z - job.travel_z) < t.reach_tol_mm or now_ns - self.entered_ns > t.state_timeout_ms * 1e6:
+                assert self.failure is not None
+                self._enter("retreated", now_ns)
+                self._finish(now_ns, *self.failure)
+            return cmds
+        return ()
+
+    # -- internals -----------------------------------------------------------------------
+    _refused_before: int | None = None
+
+    def note_refusals(self, refused: int) -> None:
+        """The driver's cumulative refusal count when the pick starts (to see new ones)."""
+        self._refused_before = refused
+
+    def _holding(self, inp: InputImage) -> bool:
+        job = self.job
+        assert job is not None
+        if job.tool == "gripper":
+            return inp.gripper.position_mm > self.tuning.empty_below_mm
+        return inp.vacuum.pressure_kpa <= job.weakest_kpa
+
+    def _enter(self, trigger: str, now_ns: int) -> None:
+        prev = self.state
+        if prev != PickState.IDLE.value:
+            self.phases[prev] = self.phases.get(prev, 0.0) + (now_ns - self.entered_ns) / 1e6
+        getattr(self, trigger)()
+        self.entered_ns = now_ns
+
+    def _move(self, x: float, y: float, z: float, r: float, speed: float) -> tuple[RobotCommand, ...]:
+        target = (round(x, 2), round(y, 2), round(z, 2), round(r, 2))
+        if target == self._last_move:
+            return ()
+        self._last_move = target
+        self._seq += 1
+        return (RobotCommand(RobotOp.MOVE, self._seq, *target, speed_pct=max(1.0, min(100.0, speed))),)
+
+    @property
+    def seq(self) -> int:
+        return self._seq
+
+    def _fail(self, now_ns: int, result: PickResult, reason: str) -> tuple[RobotCommand, ...]:
+        self.failure = (result, reason)
+        self._gripper = GripperOut(GripperMode.OPEN, 130.0, 0.0)
+        self._valve = False
+        self._enter("fail", now_ns)
+        return ()
+
+    def _finish(self, now_ns: int, result: PickResult, reason: str) -> None:
+        job = self.job
+        assert job is not None
+        self.outcome = PickOutcome(job.target_id, job.category, job.tool, result, reason, self.started_ns,
+                                   now_ns, dict(self.phases), self._grasp_xyz, job.bin_name)
+        self.job = None if result is not PickResult.ABORTED else self.job
+
+
+def outcome_event(o: PickOutcome) -> Event:
+    return Event("pick.done", (
+        ("target", o.target_id), ("category", o.category), ("tool", o.tool), ("result", o.result.value),
+        ("reason", o.reason), ("t_start_ns", o.t_start_ns), ("t_end_ns", o.t_end_ns),
+        ("phases_ms", tuple(sorted(o.phases_ms.items()))), ("grasp_xyz", o.grasp_xyz), ("bin", o.bin_name)))
+
+
+def _dist(a: tuple[float, float, float], b: tuple[float, float, float]) -> float:
+    return math.sqrt((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2)

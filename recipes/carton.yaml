@@ -1,0 +1,10 @@
+# Cartons and paper (Tetra Pak, boxes): flat tops, picked by suction.
+category: carton
+labels: [carton, paper]
+enabled: true
+priority: 5
+bin: paper
+tool: suction
+suction: {target_kpa: -70, weakest_kpa: -60, strongest_kpa: -80, timeout_ms: 600, dwell_ms: 200}
+release_ms: 150
+speed_scale: 1.0

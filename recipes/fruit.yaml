@@ -1,0 +1,10 @@
+# Fruit and vegetables: soft, gripped gently.
+category: fruit
+labels: [fruit, vegetable]
+enabled: true
+priority: 3
+bin: residual
+tool: gripper
+gripper: {force_n: 8, opening_margin: 0.10, close_ms: 300}
+release_ms: 150
+speed_scale: 0.8

@@ -1,0 +1,10 @@
+# Glass bottles: heavy and fragile; 20 N holds them, slower moves avoid swinging.
+category: glass_bottle
+labels: [glass_bottle]
+enabled: true
+priority: 7
+bin: glass_metal
+tool: gripper
+gripper: {force_n: 20, opening_margin: 0.08, close_ms: 300}
+release_ms: 200
+speed_scale: 0.6

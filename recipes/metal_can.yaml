@@ -1,0 +1,10 @@
+# Metal cans.
+category: metal_can
+labels: [metal_can]
+enabled: true
+priority: 6
+bin: glass_metal
+tool: gripper
+gripper: {force_n: 13, opening_margin: 0.08, close_ms: 300}
+release_ms: 150
+speed_scale: 1.0

@@ -1,0 +1,10 @@
+# Plastic bottles (PET, HDPE): gripped across the short side, light force.
+category: plastic_bottle
+labels: [plastic_bottle]
+enabled: true
+priority: 6
+bin: plastic
+tool: gripper
+gripper: {force_n: 10, opening_margin: 0.08, close_ms: 300}
+release_ms: 150
+speed_scale: 1.0
