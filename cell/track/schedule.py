@@ -1,0 +1,465 @@
+"""Pick scheduling: which target next, where and when the robot meets it, and what to command.
+
+Two policies behind one interface (the pick state machine drives either):
+
+- ``choose(now_ns, robot, targets, belt) -> PickPlan | None``
+- ``move_for(plan, stage, now_ns, belt, robot=None) -> MoveSpec | None``: the flange move to
+  command for a stage (APPROACH, DESCEND, GRASP, LIFT); ``plan.stream`` says whether GRASP is
+  re-sent every scan (intercept tracks the belt) or sent once (baseline's slow trace move).
+- ``should_abandon(plan, now_ns, belt) -> str | None``
+- ``tick_ok(now_ns) -> bool``: the baseline acts only on 30 ms ticks (the reference's polling).
+
+:class:`InterceptPolicy` (default) ranks targets in or approaching the pick window by recipe
+priority, then earliest deadline, and solves the intercept with the move-time model.
+:class:`BaselinePolicy` is the reference control policy of hardware.md, step by step.
+Everything is pure: ``now_ns`` is the scan's measured time, the belt is the tracker.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, replace
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+from cell.track.belt import BeltTracker
+from cell.track.frame import BeltMap
+from cell.track.movetime import MoveTimeModel, default_move_time
+from cell.track.params import RecipeView, ToolGeometry, TrackParams
+from cell.track.targets import Target, TargetState
+from cell.track.tools import (
+    GRIPPER, SUCTION, ToolChoice, choose_tool, gripper_yaw, suction_yaw, tool_offset,
+)
+
+_INF = float("inf")
+
+
+class Stage(enum.StrEnum):
+    APPROACH = "approach"
+    DESCEND = "descend"
+    GRASP = "grasp"
+    LIFT = "lift"
+
+
+@dataclass(frozen=True, slots=True)
+class MoveSpec:
+    """One flange move in the robot frame (mm, degrees) as the pick machine should send it."""
+
+    x: float
+    y: float
+    z: float
+    r: float
+    speed_pct: float
+    wait: bool = False  # the reference waits for a move to finish (w1)
+    straight: bool = False
+    halt_after_s: float | None = None  # baseline trace: HALT this long after the move starts
+
+
+@dataclass(frozen=True, slots=True)
+class PickPlan:
+    policy: str
+    target_id: int
+    label: str
+    choice: ToolChoice
+    t_plan_ns: int
+    t_descend_ns: int  # start the descent (intercept: so the tool meets the object on time)
+    t_intercept_ns: int  # tool point meets the object (estimate for the baseline)
+    t_grasp_end_ns: int  # end of the close / suction dwell
+    deadline_ns: int  # the object reaches the last point a grasp may end
+    intercept: tuple[float, float, float]  # tool point, robot frame, at t_intercept
+    flange: tuple[float, float, float, float]  # flange pose at t_intercept
+    approach: tuple[float, float, float, float]  # flange pose above it
+    wait_s: float  # idle time at the approach point (pre-positioned ahead of the object)
+    # what track_point needs: the object is (bx0 + s(t), by) in belt coordinates
+    bx0: float
+    by: float
+    pick_dz: float  # tool point above the belt plane (robot z)
+    r_deg: float
+    offset: tuple[float, float, float]  # tool point minus flange, robot frame
+    s_ref: float  # belt position at t_plan (mm)
+    v_mm_s: float  # belt speed at t_plan
+    lead_ns: int  # robot lag: stream where the object will be this much later
+    belt_map: BeltMap
+    stream: bool  # re-send GRASP targets every scan
+    halt_after_close: bool  # baseline: HALT the trace move after the close time
+    reasons: tuple[str, ...] = ()
+
+
+def _xyzr(robot: Any) -> tuple[float, float, float, float]:
+    if isinstance(robot, Sequence):
+        return (float(robot[0]), float(robot[1]), float(robot[2]),
+                float(robot[3]) if len(robot) > 3 else 0.0)
+    return float(robot.x), float(robot.y), float(robot.z), float(getattr(robot, "r", 0.0))
+
+
+def default_workspace() -> Callable[..., bool]:
+    """``cell.kin.workspace.Workspace().contains`` (the driver's rules), or a plain box."""
+    try:
+        from cell.kin.workspace import Workspace
+    except ImportError:  # kinematics missing: the reference server's own limits
+        def box(x: float, y: float, z: float, r: float = 0.0) -> bool:
+            c, s = math.cos(math.radians(-30.0)), math.sin(math.radians(-30.0))
+            return z >= -960.0 and abs(c * x - s * y) <= 396.0 and abs(s * x + c * y) <= 396.0
+        return box
+    return Workspace().contains
+
+
+def track_point(plan: PickPlan, now_ns: int, belt: BeltTracker | None = None,
+                z: float | None = None, at_ns: int | None = None
+                ) -> tuple[float, float, float, float]:
+    """Flange pose that keeps the tool on the moving object.
+
+    Uses the measured belt (``belt``) if given, else the plan's belt speed.  The pose is where
+    the object will be ``plan.lead_ns`` after ``now_ns`` (or at ``at_ns``), so the robot's
+    command lag does not leave the tool behind.  ``z`` overrides the flange z (default: pick z).
+    """
+    t = now_ns + plan.lead_ns if at_ns is None else at_ns
+    if belt is not None:
+        s = belt.position_at(t)
+    else:
+        s = plan.s_ref + plan.v_mm_s * (t - plan.t_plan_ns) * 1e-9
+    x, y, zz = plan.belt_map.robot(plan.bx0 + s, plan.by)
+    ox, oy, oz = plan.offset
+    return x - ox, y - oy, (zz + plan.pick_dz - oz) if z is None else z, plan.r_deg
+
+
+class _PolicyBase:
+    name = "?"
+
+    def __init__(
+        self,
+        params: TrackParams,
+        recipes: Mapping[str, RecipeView],
+        belt_map: BeltMap,
+        tools: ToolGeometry = ToolGeometry(),
+        move_time: MoveTimeModel | None = None,
+        in_workspace: Callable[..., bool] | None = None,
+    ) -> None:
+        self.params = params
+        self.book = recipes  # label → recipe (see params.recipe_book)
+        self.map = belt_map
+        self.tools = tools
+        self.move_time = default_move_time() if move_time is None else move_time
+        self.in_workspace = default_workspace() if in_workspace is None else in_workspace
+        self.rejects: dict[str, int] = {}  # why candidates were passed over (cumulative)
+
+    def _reject(self, why: str) -> None:
+        self.rejects[why] = self.rejects.get(why, 0) + 1
+
+    def tick_ok(self, now_ns: int) -> bool:
+        return True
+
+    def _tool(self, t: Target) -> ToolChoice | None:
+        choice, why = choose_tool(t, self.book, self.params, self.tools, self.map)
+        if choice is None:
+            t.reason = why  # so the table's "passed" record says why it was left
+            self._reject(why)
+        return choice
+
+    def _flange_at(self, plan: PickPlan, at_ns: int, belt: BeltTracker | None,
+                   dz: float = 0.0) -> tuple[float, float, float, float]:
+        x, y, z, r = track_point(plan, 0, belt, at_ns=at_ns)
+        return x, y, z + dz, r
+
+    def _build(self, t: Target, choice: ToolChoice, now_ns: int, s_now: float, v: float,
+               tau: float, desc_s: float, r: float, offset: tuple[float, float, float],
+               stream: bool, halt: bool, wait_s: float, reasons: tuple[str, ...],
+               approach: tuple[float, float, float, float] | None = None) -> PickPlan:
+        p = self.params
+        bx_i = t.bx0 + s_now + v * tau
+        x, y, z = self.map.robot(bx_i, t.by)
+        z += choice.pick_height_mm
+        ox, oy, oz = offset
+        flange = (x - ox, y - oy, z - oz, r)
+        if approach is None:
+            approach = (flange[0], flange[1], flange[2] + p.approach_height_mm, r)
+        down = p.downstream_mm - p.downstream_margin_mm
+        dl = now_ns + int((down - t.bx0 - s_now) / v * 1e9) if v > 1e-6 else now_ns + (1 << 62)
+        t_i = now_ns + int(tau * 1e9)
+        return PickPlan(
+            policy=self.name, target_id=t.id, label=t.label, choice=choice, t_plan_ns=now_ns,
+            t_descend_ns=t_i - int(desc_s * 1e9), t_intercept_ns=t_i,
+            t_grasp_end_ns=t_i + int(choice.dwell_s * 1e9), deadline_ns=dl,
+            intercept=(x, y, z), flange=flange, approach=approach, wait_s=wait_s, bx0=t.bx0,
+            by=t.by, pick_dz=choice.pick_height_mm, r_deg=r, offset=offset, s_ref=s_now,
+            v_mm_s=v, lead_ns=int(p.command_lead_s * 1e9), belt_map=self.map, stream=stream,
+            halt_after_close=halt, reasons=reasons,
+        )
+
+
+class InterceptPolicy(_PolicyBase):
+    """Priority, then earliest deadline; solve where and when the robot meets each object."""
+
+    name = "intercept"
+
+    def __init__(self, *args: Any, horizon_s: float = 4.0, iterations: int = 4,
+                 **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.horizon_s = horizon_s  # ignore targets that reach the window later than this
+        self.iterations = iterations
+
+    def choose(self, now_ns: int, robot: Any, targets: Iterable[Target], belt: BeltTracker,
+               exclude: Iterable[int] = ()) -> PickPlan | None:
+        p = self.params
+        s_now = belt.position_at(now_ns)
+        v = belt.velocity
+        up = p.upstream_mm + p.upstream_margin_mm
+        down = p.downstream_mm - p.downstream_margin_mm
+        far = up - (v * self.horizon_s if v > 0.0 else 0.0)
+        book = self.book
+        ranked: list[tuple[int, float, int, Target]] = []
+        for t in targets:
+            if t.state is not TargetState.QUEUED or t.id in exclude:
+                continue
+            bx = t.bx0 + s_now
+            if bx > down or bx < far:
+                continue
+            rec = book.get(t.label)
+            prio = rec.priority if rec is not None else -1000
+            dl = (down - bx) / v if v > 1e-6 else -bx  # stopped belt: farthest along first
+            ranked.append((-prio, dl, t.id, t))
+        if not ranked:
+            return None
+        ranked.sort()
+        q = _xyzr(robot)
+        for _, _, _, t in ranked:
+            choice = self._tool(t)
+            if choice is None:
+                continue
+            plan = self._intercept(t, choice, now_ns, s_now, v, q, up, down)
+            if plan is not None:
+                return plan
+        return None
+
+    def pre_position(self, now_ns: int, from_pose: Any, targets: Iterable[Target],
+                     belt: BeltTracker, exclude: Iterable[int] = ()
+                     ) -> tuple[float, float, float, float] | None:
+        """Where to wait next: the approach pose of the plan the robot would get from
+        ``from_pose`` (e.g. the bin after the current pick), excluding ``exclude``."""
+        plan = self.choose(now_ns, from_pose, targets, belt, exclude)
+        return None if plan is None else plan.approach
+
+    def _intercept(self, t: Target, choice: ToolChoice, now_ns: int, s_now: float, v: float,
+                   q: tuple[float, float, float, float], up: float, down: float
+                   ) -> PickPlan | None:
+        p = self.params
+        m = self.map
+        mt = self.move_time
+        ws = self.in_workspace
+        h = choice.pick_height_mm
+        app_h = p.approach_height_mm
+        travel = p.travel_speed_pct / 100.0
+        desc_s = mt((0.0, 0.0, app_h), (0.0, 0.0, 0.0), p.approach_speed_pct / 100.0)
+        lead_s = p.settle_s + desc_s
+        bxn = t.bx0 + s_now
+        by = t.by
+        # tool yaw and offset: fixed for the pick (the gripper axis rides with the belt)
+        if choice.tool == GRIPPER:
+            r = gripper_yaw(choice.grasp_axis_deg or 0.0, q[3], self.tools)
+        else:
+            x0, y0, z0 = m.robot(max(bxn, up), by)
+            r = suction_yaw(x0, y0, z0 + h, q[3], self.tools, ws)
+        ox, oy, oz = tool_offset(choice.tool, r, self.tools)
+
+        def approach_at(tau: float) -> tuple[float, float, float, float]:
+            x, y, z = m.robot(bxn + v * tau, by)
+            return x - ox, y - oy, z + h - oz + app_h, r
+
+        # fixed point: tau = T(robot → above P(tau)) + settle + descent
+        tau = 0.0
+        for _ in range(self.iterations):
+            tau = mt(q, approach_at(tau), travel) + lead_s
+        wait = 0.0
+        if bxn + v * tau < up:  # not in the window yet: pre-position above the entry point
+            if v <= 1e-6:
+                self._reject("not_in_window")
+                return None
+            t_enter = (up - bxn) / v
+            wait = t_enter - tau
+            tau = t_enter
+        dwell = choice.dwell_s
+        # the whole grasp must end inside the window; then it must be reachable throughout
+        step = 0.1
+        while True:
+            if bxn + v * (tau + dwell) > down:
+                self._reject("out_of_window")
+                return None
+            a = approach_at(tau)
+            if ws(a[0], a[1], a[2] - app_h) and ws(*a[:3]):
+                xe, ye, ze = m.robot(bxn + v * (tau + dwell), by)
+                if ws(xe - ox, ye - oy, ze + h - oz) and ws(xe - ox, ye - oy, ze + h - oz + p.lift_height_mm):
+                    break
+            if v <= 1e-6:
+                self._reject("unreachable")
+                return None
+            # not reachable yet (edge of the workspace): try meeting it further downstream
+            tau += step
+            wait += step
+        reasons = ("wait",) if wait > 0.0 else ()
+        return self._build(t, choice, now_ns, s_now, v, tau, desc_s, r, (ox, oy, oz),
+                           stream=True, halt=False, wait_s=max(wait, 0.0), reasons=reasons)
+
+    def move_for(self, plan: PickPlan, stage: Stage, now_ns: int, belt: BeltTracker | None,
+                 robot: Any = None) -> MoveSpec | None:
+        p = self.params
+        if stage is Stage.APPROACH:
+            return MoveSpec(*plan.approach, speed_pct=p.travel_speed_pct)
+        if stage is Stage.DESCEND:
+            # aim at where the object will be when the tool gets there
+            at = max(now_ns + plan.lead_ns, plan.t_intercept_ns)
+            return MoveSpec(*self._flange_at(plan, at, belt), speed_pct=p.approach_speed_pct)
+        if stage is Stage.GRASP:
+            return MoveSpec(*track_point(plan, now_ns, belt), speed_pct=p.approach_speed_pct)
+        if stage is Stage.LIFT:
+            x, y, z, r = track_point(plan, now_ns, belt)
+            return MoveSpec(x, y, z + p.lift_height_mm, r,
+                            speed_pct=p.travel_speed_pct * plan.choice.speed_scale)
+        return None
+
+    def should_abandon(self, plan: PickPlan, now_ns: int, belt: BeltTracker) -> str | None:
+        """``out_of_window`` once the grasp can no longer end before the downstream line."""
+        p = self.params
+        s = belt.position_at(max(now_ns, plan.t_intercept_ns))
+        end = plan.bx0 + s + belt.velocity * plan.choice.dwell_s
+        if end > p.downstream_mm:
+            return "out_of_window"
+        return None
+
+
+class BaselinePolicy(_PolicyBase):
+    """The reference control policy (hardware.md), as a plan generator.
+
+    One object at a time in queue order; wait until it passes the upstream line; move above it
+    at travel speed and wait; move down to where it will be after the prepare latency
+    (400 ms × belt speed) at approach speed and wait; trace along the belt by belt speed ×
+    (close time + 0.5 s) while closing, HALT after the close time.  Objects past
+    L1 + L2 − trace − latency are abandoned.  Always the gripper.  Acts on 30 ms ticks only.
+    """
+
+    name = "baseline"
+
+    def __init__(self, *args: Any, v_max_mm_s: float = 5000.0, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.v_max_mm_s = v_max_mm_s  # rated speed: converts the trace speed to percent
+        self._tick = -1
+        self._tick_now = -1
+
+    def tick_ok(self, now_ns: int) -> bool:
+        """True in the first scan of each 30 ms tick (repeat calls in that scan agree)."""
+        k = now_ns // self.params.baseline_tick_ns
+        if k != self._tick:
+            self._tick = k
+            self._tick_now = now_ns
+            return True
+        return now_ns == self._tick_now
+
+    def _trace_mm(self, choice: ToolChoice, v: float) -> float:
+        return abs(v) * (choice.dwell_s + self.params.baseline_trace_extra_s)
+
+    def _abandon_bx(self, choice: ToolChoice, v: float) -> float:
+        return (self.params.downstream_mm - self._trace_mm(choice, v)
+                - abs(v) * self.params.baseline_prepare_latency_s)
+
+    def _gripper_only(self, t: Target) -> ToolChoice | None:
+        choice = self._tool(t)
+        if choice is None:
+            return None
+        if choice.tool != GRIPPER:  # the reference always used the gripper
+            width = t.width_mm
+            if not 0.0 < width < self.tools.max_opening_mm:
+                self._reject("too_wide")
+                return None
+            opening = min(width * (1.0 + self.tools.max_margin), self.tools.max_opening_mm)
+            axis = math.degrees(self.map.robot_yaw(t.angle_b))
+            rec = self.book.get(t.label)
+            close = rec.close_dwell_s if rec is not None else 0.3
+            choice = replace(choice, tool=GRIPPER, opening_mm=opening, grasp_axis_deg=axis,
+                             dwell_s=close)
+        return choice
+
+    def choose(self, now_ns: int, robot: Any, targets: Iterable[Target], belt: BeltTracker,
+               exclude: Iterable[int] = ()) -> PickPlan | None:
+        if not self.tick_ok(now_ns):
+            return None
+        p = self.params
+        s_now = belt.position_at(now_ns)
+        v = belt.velocity
+        queue = sorted((t for t in targets if t.state is TargetState.QUEUED
+                        and t.id not in exclude), key=lambda t: t.id)[: p.baseline_queue]
+        q = _xyzr(robot)
+        for t in queue:  # FIFO: the head of the queue, unless it is out of reach
+            choice = self._gripper_only(t)
+            if choice is None:
+                continue
+            bx = t.bx0 + s_now
+            if bx >= self._abandon_bx(choice, v):
+                self._reject("abandoned")
+                continue
+            if bx < p.upstream_mm:
+                return None  # wait for the head to pass the upstream line
+            r = gripper_yaw(choice.grasp_axis_deg or 0.0, q[3], self.tools)
+            offset = tool_offset(GRIPPER, r, self.tools)
+            desc = self.move_time((0.0, 0.0, p.approach_height_mm), (0.0, 0.0, 0.0),
+                                  p.approach_speed_pct / 100.0)
+            plan = self._build(t, choice, now_ns, s_now, v, 0.0, 0.0, r, offset,
+                               stream=False, halt=True, wait_s=0.0, reasons=("baseline",))
+            # estimated meeting time: above (travel, wait) + latency, for statistics only
+            t_above = self.move_time(q, plan.approach, p.travel_speed_pct / 100.0)
+            tau = t_above + p.baseline_tick_ns * 1e-9 + desc
+            return replace(plan, t_intercept_ns=now_ns + int(tau * 1e9),
+                           t_descend_ns=now_ns + int((t_above + p.baseline_tick_ns * 1e-9) * 1e9),
+                           t_grasp_end_ns=now_ns + int((tau + choice.dwell_s) * 1e9))
+        return None
+
+    def pre_position(self, now_ns: int, from_pose: Any, targets: Iterable[Target],
+                     belt: BeltTracker, exclude: Iterable[int] = ()) -> None:
+        return None  # the reference waits where it is
+
+    def move_for(self, plan: PickPlan, stage: Stage, now_ns: int, belt: BeltTracker | None,
+                 robot: Any = None) -> MoveSpec | None:
+        p = self.params
+        if stage is Stage.APPROACH:  # above where it is now, travel speed, wait
+            x, y, z, r = self._flange_at(plan, now_ns, belt, p.approach_height_mm)
+            return MoveSpec(x, y, z, r, speed_pct=p.travel_speed_pct, wait=True)
+        if stage is Stage.DESCEND:  # to where it will be after the prepare latency, wait
+            at = now_ns + int(p.baseline_prepare_latency_s * 1e9)
+            return MoveSpec(*self._flange_at(plan, at, belt), speed_pct=p.approach_speed_pct,
+                            wait=True)
+        if stage is Stage.GRASP:  # slow trace along the belt, HALT after the close time
+            v = belt.velocity if belt is not None else plan.v_mm_s
+            trace = self._trace_mm(plan.choice, v)
+            if robot is not None:
+                x, y, z, r = _xyzr(robot)
+            else:
+                x, y, z, r = self._flange_at(plan, now_ns, belt)
+            dx, dy, dz = plan.belt_map.belt_dir()
+            sgn = 1.0 if v >= 0 else -1.0
+            speed = 100.0 * abs(v) / self.v_max_mm_s
+            return MoveSpec(x + sgn * dx * trace, y + sgn * dy * trace, z + sgn * dz * trace, r,
+                            speed_pct=max(speed, 0.1), wait=False, straight=True,
+                            halt_after_s=plan.choice.dwell_s)
+        if stage is Stage.LIFT:
+            if robot is not None:
+                x, y, z, r = _xyzr(robot)
+            else:
+                x, y, z, r = plan.flange
+            return MoveSpec(x, y, z + p.lift_height_mm, r, speed_pct=p.travel_speed_pct,
+                            wait=True)
+        return None
+
+    def should_abandon(self, plan: PickPlan, now_ns: int, belt: BeltTracker) -> str | None:
+        """Before starting (APPROACH): the object is past the reference's reach line."""
+        bx = plan.bx0 + belt.position_at(now_ns)
+        if bx >= self._abandon_bx(plan.choice, belt.velocity):
+            return "out_of_window"
+        return None
+
+
+def make_policy(name: str, params: TrackParams, recipes: Mapping[str, RecipeView],
+                belt_map: BeltMap, **kwargs: Any) -> InterceptPolicy | BaselinePolicy:
+    """``intercept`` (default) or ``baseline``; kwargs go to the policy (tools, move_time,
+    in_workspace, ...)."""
+    if name == "baseline":
+        return BaselinePolicy(params, recipes, belt_map, **kwargs)
+    if name == "intercept":
+        return InterceptPolicy(params, recipes, belt_map, **kwargs)
+    raise ValueError(f"unknown policy {name!r} (intercept | baseline)")
