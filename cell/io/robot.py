@@ -1,0 +1,391 @@
+"""Robot driver: a TCP client for the reference robot protocol, on its own thread.
+
+The scan never waits for the robot.  ``submit`` (write phase) only queues commands;
+``snapshot`` (read phase) only copies the latest state.  The driver thread owns the socket:
+it sends queued commands one at a time (the server answers one request with one reply),
+polls the position (``R:p``) at ``poll_hz`` and the power state (``R:i``) now and then, and
+reconnects with exponential backoff when the connection breaks.
+
+Safety rule that holds whatever the caller asks: every move target is checked against the
+configured :class:`~cell.kin.workspace.Workspace` *in this thread, right before sending*.  A
+refused target never reaches the socket; it is counted (``RobotIn.refused``) and named in
+``last_error``.  Incremental moves (MI) are turned into absolute moves (MA) here, from the
+latest fresh position of a robot standing still, so the check sees the real target; an MI
+without such a position is refused.  The composition follows the reference server
+(``current * Transform3D(dx, dy, dz, dr, 0, 0)``: the xy step is turned by the current yaw).
+
+Queue rules: consecutive MA moves coalesce to the newest; HALT/POWER/CONTROLLER are never
+dropped; HALT jumps the queue and discards the moves queued before it.  A HALT cannot
+interrupt a ``w1`` move already sent -- the reference server does not read while it waits;
+use ``w0`` moves (and the ``moving`` flag) when a halt must be prompt.
+
+Health: OFFLINE (no connection), STALE (no position within ``stale_s``, except while a w1
+move is legitimately in flight), ERROR (an error/malformed reply within ``error_hold_s``),
+else OK.  Figures and times are integer ns from ``clock`` (default ``time.monotonic_ns``).
+"""
+from __future__ import annotations
+
+import collections
+import math
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+from cell.image import Health, RobotCommand, RobotIn, RobotOp
+from cell.io import robot_protocol as rp
+from cell.kin.motion import DEFAULT_LIMITS, MotionLimits, move_time
+from cell.kin.workspace import Workspace
+
+_NS = 1_000_000_000
+
+
+class _Fault(Exception):
+    """Internal: a named fault that ends the current connection."""
+
+    def __init__(self, name: str, detail: str) -> None:
+        super().__init__(f"{name}: {detail}")
+        self.name = name
+
+
+class RobotConnection:
+    """One blocking TCP connection with strict framing; used by the driver thread and the bench."""
+
+    def __init__(self, host: str, port: int, connect_timeout_s: float = 1.0) -> None:
+        self._sock = socket.create_connection((host, port), timeout=connect_timeout_s)
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._reader = rp.FrameReader()
+        self._frames: collections.deque[str | rp.Malformed] = collections.deque()
+
+    def close(self) -> None:
+        try:
+            self._sock.close()
+        except OSError:
+            pass
+
+    def request(self, text: str, timeout_s: float, clock: Callable[[], int] = time.monotonic_ns
+                ) -> tuple[rp.Reply | rp.Malformed, int, int]:
+        """Send one request, wait for one reply frame.  Returns (reply, t_sent_ns, t_reply_ns).
+
+        Raises _Fault for timeouts and a closed peer (the connection is then unusable).
+        """
+        if self._frames:  # a reply nobody asked for: the stream is out of step
+            stray = self._frames.popleft()
+            raise _Fault(rp.FAULT_MALFORMED, f"unsolicited reply {str(stray)[:60]!r}")
+        t0 = clock()
+        deadline = t0 + int(timeout_s * _NS)
+        try:
+            self._sock.sendall(text.encode("ascii"))
+            while not self._frames:
+                left = (deadline - clock()) / _NS
+                if left <= 0:
+                    raise _Fault(rp.FAULT_TIMEOUT, f"no reply to {text} within {timeout_s:.3f} s")
+                self._sock.settimeout(left)
+                data = self._sock.recv(4096)
+                if not data:
+                    raise _Fault(rp.FAULT_DISCONNECTED, "peer closed the connection")
+                self._frames.extend(self._reader.feed(data))
+        except socket.timeout:
+            raise _Fault(rp.FAULT_TIMEOUT, f"no reply to {text} within {timeout_s:.3f} s") from None
+        except OSError as e:
+            raise _Fault(rp.FAULT_DISCONNECTED, str(e)) from None
+        t1 = clock()
+        frame = self._frames.popleft()
+        if isinstance(frame, rp.Malformed):
+            return frame, t0, t1
+        return rp.parse_reply(frame), t0, t1
+
+
+@dataclass(slots=True)
+class _State:
+    connected: bool = False
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    r: float = 0.0
+    t_ns: int = 0  # 0 = no position yet on this connection
+    have_pos: bool = False
+    moving: bool = False
+    powered: bool = False
+    acked_seq: int = 0
+    refused: int = 0
+    errors: int = 0
+    last_error: str = ""
+    last_error_ns: int = -(10**18)
+    w1_deadline_ns: int = 0  # > 0 while a w1 move is in flight
+    target: tuple[float, float, float, float] | None = None  # last accepted w0 target
+    target_ack_ns: int = 0
+    prev_pos: tuple[float, float, float] | None = None
+    sent: int = 0
+    coalesced: int = 0
+    reconnects: int = 0
+
+
+class RobotDriver:
+    def __init__(self, host: str, port: int, workspace: Workspace, poll_hz: float = 50.0,
+                 timeout_s: float = 0.5, clock: Callable[[], int] = time.monotonic_ns,
+                 connect_timeout_s: float = 1.0, stale_s: float = 0.25, error_hold_s: float = 1.0,
+                 backoff_min_s: float = 0.05, backoff_max_s: float = 2.0, info_period_s: float = 1.0,
+                 limits: MotionLimits = DEFAULT_LIMITS, max_queue: int = 64) -> None:
+        if not (poll_hz > 0 and timeout_s > 0 and stale_s > 0):
+            raise ValueError("poll_hz, timeout_s and stale_s must be positive")
+        self.host, self.port = host, port
+        self.workspace = workspace
+        self.poll_period_ns = int(_NS / poll_hz)
+        self.timeout_s = timeout_s
+        self.clock = clock
+        self.connect_timeout_s = connect_timeout_s
+        self.stale_ns = int(stale_s * _NS)
+        self.error_hold_ns = int(error_hold_s * _NS)
+        self.backoff_min_s, self.backoff_max_s = backoff_min_s, backoff_max_s
+        self.info_period_ns = int(info_period_s * _NS)
+        self.limits = limits
+        self.max_queue = max_queue
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._queue: collections.deque[RobotCommand] = collections.deque()
+        self._busy = False  # a queued command is being sent
+        self._st = _State()
+        self._thread: threading.Thread | None = None
+        self._conn: RobotConnection | None = None
+
+    # ---- scan side -------------------------------------------------------------------
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name=f"robot@{self.host}:{self.port}",
+                                        daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        conn = self._conn
+        if conn is not None:
+            conn.close()  # unblocks a thread waiting for a w1 reply
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+
+    def submit(self, cmds: Iterable[RobotCommand]) -> None:
+        """Queue commands from the scan's output image; never blocks on the robot."""
+        with self._lock:
+            q = self._queue
+            for c in cmds:
+                if c.op is RobotOp.HALT:
+                    kept = [k for k in q if k.op not in (RobotOp.MOVE, RobotOp.MOVE_REL)]
+                    halts = [k for k in kept if k.op is RobotOp.HALT]
+                    others = [k for k in kept if k.op is not RobotOp.HALT]
+                    self._st.coalesced += len(q) - len(kept)
+                    q.clear()
+                    q.extend(halts + [c] + others)
+                elif c.op is RobotOp.MOVE and q and q[-1].op is RobotOp.MOVE:
+                    q[-1] = c
+                    self._st.coalesced += 1
+                else:
+                    if len(q) >= self.max_queue:
+                        # shed the oldest move, never a HALT/POWER/CONTROLLER
+                        for i, k in enumerate(q):
+                            if k.op in (RobotOp.MOVE, RobotOp.MOVE_REL):
+                                del q[i]
+                                self._st.coalesced += 1
+                                break
+                    q.append(c)
+        self._wake.set()
+
+    def snapshot(self) -> RobotIn:
+        now = self.clock()
+        with self._lock:
+            s = self._st
+            in_w1 = s.w1_deadline_ns > 0 and now <= s.w1_deadline_ns
+            if not s.connected:
+                health = Health.OFFLINE
+            elif now - s.last_error_ns < self.error_hold_ns:
+                health = Health.ERROR
+            elif not s.have_pos or (now - s.t_ns > self.stale_ns and not in_w1):
+                health = Health.STALE
+            else:
+                health = Health.OK
+            return RobotIn(x=s.x, y=s.y, z=s.z, r=s.r, t_ns=s.t_ns, moving=s.moving,
+                           powered=s.powered, acked_seq=s.acked_seq, refused=s.refused,
+                           errors=s.errors, last_error=s.last_error, health=health)
+
+    def pending(self) -> int:
+        """Commands queued or being sent (for tests and tools)."""
+        with self._lock:
+            return len(self._queue) + (1 if self._busy else 0)
+
+    def stats(self) -> dict[str, int]:
+        with self._lock:
+            return {"sent": self._st.sent, "coalesced": self._st.coalesced,
+                    "connects": self._st.reconnects, "refused": self._st.refused,
+                    "errors": self._st.errors}
+
+    # ---- driver thread ---------------------------------------------------------------
+    def _fault(self, name: str, detail: str, count: bool = True) -> None:
+        with self._lock:
+            if count:
+                self._st.errors += 1
+            self._st.last_error = f"{name}: {detail}"
+            if name != rp.FAULT_REFUSED:
+                self._st.last_error_ns = self.clock()
+
+    def _run(self) -> None:
+        backoff = self.backoff_min_s
+        while not self._stop.is_set():
+            try:
+                self._conn = RobotConnection(self.host, self.port, self.connect_timeout_s)
+            except OSError as e:
+                with self._lock:
+                    self._st.last_error = f"{rp.FAULT_CONNECT}: {e}"
+                self._stop.wait(backoff)
+                backoff = min(backoff * 2.0, self.backoff_max_s)
+                continue
+            backoff = self.backoff_min_s
+            with self._lock:
+                self._st.connected = True
+                self._st.have_pos = False
+                self._st.reconnects += 1
+            try:
+                self._serve(self._conn)
+            except _Fault as f:
+                if not self._stop.is_set():
+                    self._fault(f.name, str(f).split(": ", 1)[1],
+                                count=f.name != rp.FAULT_DISCONNECTED)
+            finally:
+                self._conn.close()
+                self._conn = None
+                with self._lock:
+                    self._st.connected = False
+                    self._st.w1_deadline_ns = 0
+                    self._st.moving = False
+                    self._busy = False
+
+    def _serve(self, conn: RobotConnection) -> None:
+        next_poll = self.clock()
+        next_info = next_poll
+        while not self._stop.is_set():
+            with self._lock:
+                cmd = self._queue.popleft() if self._queue else None
+                self._busy = cmd is not None
+            if cmd is not None:
+                self._send_command(conn, cmd)
+                with self._lock:
+                    self._busy = False
+                continue
+            now = self.clock()
+            if now >= next_info:
+                self._read_info(conn)
+                next_info = now + self.info_period_ns
+            if now >= next_poll:
+                self._poll(conn)
+                next_poll = max(next_poll + self.poll_period_ns, now)
+                continue
+            self._wake.wait((next_poll - now) / _NS)
+            self._wake.clear()
+
+    def _request(self, conn: RobotConnection, text: str, timeout_s: float):
+        reply, t0, t1 = conn.request(text, timeout_s, self.clock)
+        if isinstance(reply, rp.Malformed):
+            # out of step with the server: a fresh connection resynchronises the stream
+            raise _Fault(rp.FAULT_MALFORMED, f"{text} -> {reply}")
+        return reply, t0, t1
+
+    def _poll(self, conn: RobotConnection) -> None:
+        reply, t0, t1 = self._request(conn, rp.READ_POSITION, self.timeout_s)
+        pos = rp.parse_position(reply)
+        if isinstance(pos, rp.Malformed):
+            raise _Fault(rp.FAULT_MALFORMED, f"R:p -> {pos}")
+        mid = (t0 + t1) // 2
+        with self._lock:
+            s = self._st
+            prev = (s.x, s.y, s.z) if s.have_pos else None
+            s.x, s.y, s.z, s.r = pos.x, pos.y, pos.z, pos.yaw
+            s.t_ns, s.have_pos = mid, True
+            if s.target is not None:
+                tx, ty, tz, _ = s.target
+                far = math.dist((pos.x, pos.y, pos.z), (tx, ty, tz)) > 1.0
+                changed = prev is not None and math.dist(prev, (pos.x, pos.y, pos.z)) > 0.3
+                young = mid - s.target_ack_ns < 100_000_000
+                s.moving = far and (changed or young)
+                if not s.moving:
+                    s.target = None
+            else:
+                s.moving = s.w1_deadline_ns > 0
+
+    def _read_info(self, conn: RobotConnection) -> None:
+        reply, _, _ = self._request(conn, rp.READ_INFO, self.timeout_s)
+        info = rp.parse_info(reply)
+        if isinstance(info, rp.Malformed):
+            raise _Fault(rp.FAULT_MALFORMED, f"R:i -> {info}")
+        if info.power is not None:
+            with self._lock:
+                self._st.powered = bool(info.power)
+
+    def _absolute(self, cmd: RobotCommand) -> tuple[tuple[float, float, float, float] | None, str]:
+        """The absolute target a move command asks for, or (None, reason)."""
+        if cmd.op is RobotOp.MOVE:
+            return (cmd.x, cmd.y, cmd.z, cmd.r), ""
+        with self._lock:
+            s = self._st
+            fresh = s.have_pos and self.clock() - s.t_ns <= self.stale_ns
+            still = not s.moving and s.w1_deadline_ns == 0
+            base = (s.x, s.y, s.z, s.r)
+        if not (fresh and still):
+            return None, "MI needs a fresh position of a robot standing still"
+        for v in (cmd.x, cmd.y, cmd.z, cmd.r):
+            if not math.isfinite(v):
+                return None, f"MI step is not finite ({v!r})"
+        c, sn = math.cos(math.radians(base[3])), math.sin(math.radians(base[3]))
+        return (base[0] + c * cmd.x - sn * cmd.y, base[1] + sn * cmd.x + c * cmd.y,
+                base[2] + cmd.z, base[3] + cmd.r), ""
+
+    def _send_command(self, conn: RobotConnection, cmd: RobotCommand) -> None:
+        timeout = self.timeout_s
+        target = None
+        if cmd.op in (RobotOp.MOVE, RobotOp.MOVE_REL):
+            target, why = self._absolute(cmd)
+            if target is not None:
+                # check exactly what goes on the wire (the format keeps 4 decimals)
+                target = tuple(round(v, 4) if math.isfinite(v) else v for v in target)  # type: ignore[assignment]
+                why = self.workspace.check(*target) or ""
+            if target is None or why:
+                with self._lock:
+                    self._st.refused += 1
+                self._fault(rp.FAULT_REFUSED, f"seq {cmd.seq} {cmd.op.value}: {why}", count=False)
+                return
+            text = rp.format_move("MA", *target, f=cmd.speed_pct, a=cmd.accel_pct,
+                                  d=cmd.decel_pct, s=cmd.scurve, straight=cmd.straight,
+                                  wait=cmd.wait)
+            if cmd.wait:
+                with self._lock:
+                    s = self._st
+                    start = (s.x, s.y, s.z, s.r) if s.have_pos else None
+                lim = self.limits.scaled(cmd.speed_pct, cmd.accel_pct, cmd.decel_pct, cmd.scurve > 0)
+                est = move_time(start, target, lim) if start is not None else 5.0
+                timeout = self.timeout_s + 2.0 * est + 0.5
+                with self._lock:
+                    self._st.w1_deadline_ns = self.clock() + int(timeout * _NS)
+                    self._st.moving = True
+        else:
+            text = rp.format_request(cmd)
+        try:
+            reply, _, t1 = self._request(conn, text, timeout)
+        finally:
+            with self._lock:
+                self._st.w1_deadline_ns = 0
+        with self._lock:
+            s = self._st
+            s.sent += 1
+            s.acked_seq = max(s.acked_seq, cmd.seq)
+            if cmd.op is RobotOp.HALT or (target is not None and cmd.wait):
+                s.target, s.moving = None, False
+            elif target is not None and reply.ok:
+                s.target, s.target_ack_ns, s.moving = target, t1, True
+            if cmd.op is RobotOp.POWER and reply.ok:
+                s.powered = cmd.on
+        if not reply.ok:
+            self._fault(rp.FAULT_ERROR_REPLY, f"seq {cmd.seq} {text} -> {reply.message or 'error'}")

@@ -1,0 +1,188 @@
+"""The real driver against the simulated robot over loopback sockets."""
+import math
+import time
+
+import pytest
+
+from cell.image import Health, RobotCommand, RobotOp
+from cell.io.robot import RobotDriver
+from cell.kin.workspace import Workspace
+from cell.sim.robot_model import RobotModel
+from cell.sim.robot_server import RobotServer
+
+from .conftest import wait_until
+
+WS = Workspace()
+
+
+@pytest.fixture
+def sim():
+    model = RobotModel()
+    server = RobotServer(model)
+    port = server.start()
+    drivers = []
+
+    def driver(**kw):
+        kw.setdefault("poll_hz", 100.0)
+        d = RobotDriver("127.0.0.1", port, WS, **kw)
+        d.start()
+        drivers.append(d)
+        assert wait_until(lambda: d.snapshot().health is Health.OK)
+        return d
+
+    yield model, server, driver
+    for d in drivers:
+        d.stop()
+    server.stop()
+
+
+def mv(seq, x, y, z, r=0.0, **kw):
+    return RobotCommand(RobotOp.MOVE, seq, x=x, y=y, z=z, r=r, **kw)
+
+
+def near(s, p, tol=0.5):
+    return math.dist((s.x, s.y, s.z), p) < tol
+
+
+def test_position_readout_and_info(sim):
+    model, _, driver = sim
+    d = driver()
+    s = d.snapshot()
+    assert near(s, (0, 0, -790), 0.2) and s.powered and s.t_ns > 0
+    assert s.t_ns <= time.monotonic_ns()
+
+
+def test_move_w0_reaches_target_and_reports_moving(sim):
+    model, _, driver = sim
+    d = driver()
+    d.submit((mv(1, 250, -50, -900, 15, speed_pct=20),))
+    assert wait_until(lambda: d.snapshot().moving)
+    assert wait_until(lambda: not d.snapshot().moving and near(d.snapshot(), (250, -50, -900)))
+    s = d.snapshot()
+    assert s.acked_seq == 1 and abs(s.r - 15) < 0.1 and s.errors == 0
+
+
+def test_move_w1_acks_after_the_move(sim):
+    model, _, driver = sim
+    d = driver()
+    d.submit((mv(5, -200, 100, -850, wait=True, speed_pct=30),))
+    assert wait_until(lambda: d.snapshot().acked_seq == 5)
+    # the reply came only when done: the truth is at the target already
+    assert model.pose()[:3] == (-200.0, 100.0, -850.0)
+
+
+def test_blending_new_target_replaces_running_move(sim):
+    model, _, driver = sim
+    d = driver()
+    d.submit((mv(1, 350, 0, -800, speed_pct=10),))
+    assert wait_until(lambda: d.snapshot().x > 20)
+    d.submit((mv(2, -100, -100, -900, speed_pct=10),))
+    xs = []
+
+    def arrived():
+        xs.append(model.pose()[0])
+        return near(d.snapshot(), (-100, -100, -900)) and not d.snapshot().moving
+
+    assert wait_until(arrived)
+    assert model.moves == 2
+    assert max(xs) < 300  # turned back long before the first target: it was replaced
+
+
+def test_halt_stops_motion(sim):
+    model, _, driver = sim
+    d = driver()
+    d.submit((mv(1, 350, 0, -800, speed_pct=5, accel_pct=5),))
+    assert wait_until(lambda: d.snapshot().x > 10)
+    d.submit((RobotCommand(RobotOp.HALT, 2),))
+    assert wait_until(lambda: d.snapshot().acked_seq == 2)
+    assert wait_until(lambda: not model.moving)
+    x = model.pose()[0]
+    assert 10 < x < 349
+    time.sleep(0.1)
+    assert model.pose()[0] == x
+
+
+def test_halt_jumps_queue_and_drops_queued_moves(sim):
+    model, server, driver = sim
+    d = driver()
+    server.delay_s = 0.05  # keep the queue from draining instantly
+    d.submit((mv(1, 100, 0, -800), mv(2, 0, 100, -800), RobotCommand(RobotOp.POWER, 3, on=True),
+              RobotCommand(RobotOp.HALT, 4)))
+    assert wait_until(lambda: d.pending() == 0)
+    assert d.snapshot().acked_seq == 4
+    assert model.moves <= 1  # at most the move already on the wire went out
+    assert d.stats()["coalesced"] >= 1
+
+
+def test_error_reply_is_a_named_fault(sim):
+    model, _, driver = sim
+    d = driver(error_hold_s=30.0)
+    model.set_power(False)  # robot refuses moves with power off -> <error|>
+    d.submit((mv(1, 0, 0, -800),))
+    assert wait_until(lambda: d.snapshot().errors == 1)
+    s = d.snapshot()
+    assert s.last_error.startswith("error_reply:") and "seq 1" in s.last_error
+    assert s.health is Health.ERROR and s.acked_seq == 1
+    assert wait_until(lambda: not d.snapshot().powered)
+
+
+def test_power_commands(sim):
+    model, _, driver = sim
+    d = driver()
+    d.submit((RobotCommand(RobotOp.POWER, 1, on=False),))
+    assert wait_until(lambda: not model.powered and not d.snapshot().powered)
+    d.submit((RobotCommand(RobotOp.POWER, 2, on=True), RobotCommand(RobotOp.CONTROLLER, 3, on=True)))
+    assert wait_until(lambda: model.powered and d.snapshot().acked_seq == 3)
+
+
+def test_workspace_refusal_never_reaches_robot(sim):
+    model, _, driver = sim
+    d = driver()
+    d.submit((mv(1, 0, 0, -965), mv(2, 0, 0, -800)))  # coalesces to the good one
+    d.submit((mv(3, 300, 300, -900),))
+    assert wait_until(lambda: d.snapshot().refused == 1)
+    s = d.snapshot()
+    assert "frame rule" in s.last_error and s.last_error.startswith("refused:")
+    assert model.refusals == 0
+
+
+def test_incremental_move_becomes_checked_absolute(sim):
+    model, _, driver = sim
+    d = driver()
+    d.submit((mv(1, 100, 0, -850, wait=True),))
+    assert wait_until(lambda: d.snapshot().acked_seq == 1 and near(d.snapshot(), (100, 0, -850)))
+    time.sleep(0.05)
+    d.submit((RobotCommand(RobotOp.MOVE_REL, 2, x=20, z=-5, wait=True),))
+    assert wait_until(lambda: d.snapshot().acked_seq == 2)
+    x, y, z, _ = model.pose()
+    assert abs(x - 120) < 0.5 and abs(z + 855) < 0.5
+    d.submit((RobotCommand(RobotOp.MOVE_REL, 3, z=-200),))  # would go below the floor
+    assert wait_until(lambda: d.snapshot().refused == 1)
+
+
+def test_peer_killed_and_restarted(sim):
+    model, server, driver = sim
+    d = driver(stale_s=0.1, backoff_max_s=0.2)
+    server.stop()
+    assert wait_until(lambda: d.snapshot().health in (Health.OFFLINE, Health.STALE))
+    assert wait_until(lambda: d.snapshot().health is Health.OFFLINE)
+    server.start()
+    assert wait_until(lambda: d.snapshot().health is Health.OK)
+    d.submit((mv(9, 50, 50, -850, wait=True),))
+    assert wait_until(lambda: d.snapshot().acked_seq == 9)
+
+
+def test_peer_stops_answering_goes_stale_then_recovers(sim):
+    model, server, driver = sim
+    d = driver(stale_s=0.1, timeout_s=0.3)
+    server.mute = True
+    assert wait_until(lambda: d.snapshot().health is not Health.OK)
+    seen = set()
+    end = time.monotonic() + 0.8
+    while time.monotonic() < end:
+        seen.add(d.snapshot().health)
+        time.sleep(0.01)
+    assert Health.OK not in seen and Health.STALE in seen
+    assert "timeout" in d.snapshot().last_error
+    server.mute = False
+    assert wait_until(lambda: d.snapshot().health is Health.OK)
