@@ -1,0 +1,99 @@
+"""The worker process under its supervisor: detections flow, a killed worker is restarted."""
+from __future__ import annotations
+
+import functools
+import os
+import signal
+import time
+
+import pytest
+
+from cell.image import Health
+from cell.vision.detect_classical import ClassicalConfig, ClassicalDetector
+from cell.vision.filter import FilterConfig
+from cell.vision.synth import synth_px_to_mm, synth_source
+from cell.vision.worker import SupervisorConfig, VisionSupervisor, WorkerConfig
+
+
+def wait_for(pred, timeout: float, step: float = 0.05):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    return None
+
+
+def wait_snap(sup, pred, timeout: float, step: float = 0.05):
+    def f():
+        s = sup.snapshot()
+        return s if pred(s) else None
+    return wait_for(f, timeout, step)
+
+
+def make_config(**kw) -> WorkerConfig:
+    return WorkerConfig(
+        source_factory=functools.partial(synth_source, fps=20.0, speed_mm_s=400.0),
+        detector_factory=functools.partial(ClassicalDetector, ClassicalConfig()),
+        pixel_to_plane=synth_px_to_mm,
+        filter=FilterConfig(belt_speed_mm_s=400.0, min_hits=2),
+        nice=0, **kw)
+
+
+def test_worker_killed_is_reported_and_restarted():
+    got = []
+    sup = VisionSupervisor(make_config(),
+                           SupervisorConfig(heartbeat_timeout_s=2.0, backoff_s=(0.3, 1.0)))
+    with sup:
+        assert wait_for(lambda: got.extend(sup.drain()) or len(got) >= 2, 60.0)
+        snap = sup.snapshot()
+        assert snap.alive and snap.health == Health.OK and snap.frames > 0
+        d = got[0]
+        assert d.t_exposure_ns > 0 and d.width_mm > 0 and d.track_id > 0
+        pid = sup.pid
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        down = wait_snap(sup, lambda s: not s.alive, 10.0, 0.005)
+        assert down is not None, "supervisor never reported the worker down"
+        assert down.health in (Health.OFFLINE, Health.ERROR) and "exit" in down.error
+        up = wait_snap(sup, lambda s: s.alive and s.restarts == 1, 10.0)
+        assert up is not None and sup.pid != pid
+        sup.drain()
+        more = []
+        assert wait_for(lambda: more.extend(sup.drain()) or len(more) >= 1, 60.0)
+        s = sup.snapshot()
+        assert s.health == Health.OK and s.frames > snap.frames
+    assert not sup.snapshot().alive
+
+
+def test_crashing_worker_backs_off_and_says_why():
+    cfg = WorkerConfig(source_factory=functools.partial(synth_source, fail="camera unplugged"),
+                       detector_factory=functools.partial(ClassicalDetector, ClassicalConfig()),
+                       pixel_to_plane=synth_px_to_mm, nice=0)
+    sup = VisionSupervisor(cfg, SupervisorConfig(backoff_s=(0.2, 0.4, 60.0)))
+    with sup:
+        s = wait_snap(sup, lambda x: x.restarts >= 2 and not x.alive, 60.0)
+        assert s is not None
+        assert s.health == Health.ERROR and "camera unplugged" in s.error
+        # Third failure waits 60 s: no restart storm.
+        time.sleep(1.0)
+        assert sup.snapshot().restarts == 2
+
+
+def test_full_queue_drops_oldest_and_counts():
+    import multiprocessing as mp
+
+    from cell.image import Detection
+    from cell.vision.worker import DROPS, N_SHARED, _put_drop_oldest
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue(2)
+    shared = [0] * N_SHARED
+    mk = lambda i: (Detection(i, "x", 1.0, 0, 0, 0, 0, 0, 1, 1),)  # noqa: E731
+    for i in range(5):
+        _put_drop_oldest(q, mk(i), shared)
+        time.sleep(0.05)  # let the feeder thread flush
+    got = [q.get(timeout=2)[0].t_exposure_ns for _ in range(2)]
+    assert got == [3, 4]
+    assert shared[DROPS] == 3
