@@ -1,0 +1,158 @@
+"""`cell jog` driven through a real pseudo-terminal against the API server and a fake cell."""
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import termios
+import threading
+
+import pytest
+
+from cell.image import CommandKind
+from cell.jog import split_keys
+
+from conftest import REPO, wait_until
+
+
+class Pty:
+    """Runs a command on a pty and collects everything it prints."""
+
+    def __init__(self, argv: list[str]):
+        self.master, self.slave = os.openpty()
+        env = dict(os.environ, PYTHONPATH=str(REPO), TERM="xterm")
+        self.proc = subprocess.Popen(argv, stdin=self.slave, stdout=self.slave, stderr=self.slave,
+                                     env=env, cwd=REPO, start_new_session=True)
+        self.out = bytearray()
+        self.lock = threading.Lock()
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                chunk = os.read(self.master, 4096)
+            except OSError:
+                return
+            if not chunk:
+                return
+            with self.lock:
+                self.out += chunk
+
+    def text(self) -> str:
+        with self.lock:
+            return self.out.decode("utf-8", "replace")
+
+    def screen(self) -> str:
+        """The last full screen drawn (everything after the last clear)."""
+        return self.text().rsplit("\x1b[2J", 1)[-1]
+
+    def type(self, keys: str) -> None:
+        os.write(self.master, keys.encode())
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(30)
+        os.close(self.slave)
+        os.close(self.master)
+
+
+@pytest.fixture
+def jog(server):
+    p = Pty([sys.executable, "-m", "cell.ops_cli", "jog", "--socket", str(server.socket_path)])
+    yield p
+    p.close()
+
+
+def kinds(cell):
+    with cell.lock:
+        return [(c.kind, c.arg) for c in cell.commands]
+
+
+def test_jog_session(jog, cell):
+    wait_until(lambda: "position" in jog.screen(), what="the jog screen")
+    assert "state: idle" in jog.screen()
+    saved_during = termios.tcgetattr(jog.slave)
+    assert not saved_during[3] & termios.ECHO and not saved_during[3] & termios.ICANON
+
+    jog.type("d")  # x +10 mm (default step)
+    wait_until(lambda: kinds(cell) == [(CommandKind.JOG, "x+10.0")], what="the x move")
+    wait_until(lambda: re.search(r"x\s+\+10\.00", jog.screen()) is not None,
+               what="the new position in the readout")
+
+    jog.type("b")
+    wait_until(lambda: (CommandKind.JOG, "belt:forward") in kinds(cell), what="belt forward")
+    wait_until(lambda: "belt forward" in jog.screen(), what="belt readout")
+    jog.type(" ")
+    wait_until(lambda: (CommandKind.JOG, "belt:stop") in kinds(cell), what="belt stop")
+
+    jog.type("v")
+    wait_until(lambda: (CommandKind.JOG, "valve:on") in kinds(cell), what="valve on")
+    wait_until(lambda: "valve on" in jog.screen(), what="valve readout")
+    jog.type("v")
+    wait_until(lambda: (CommandKind.JOG, "valve:off") in kinds(cell), what="valve off")
+    assert not cell.valve
+
+    # a move the cell refuses (workspace) is shown, and the position does not change
+    with cell.lock:
+        cell.pos["x"] = 380.0
+    jog.type("4")
+    jog.type("\x1b[C")  # right arrow: x +50
+    wait_until(lambda: "refused: x+50 would leave the workspace" in jog.screen(),
+               what="the workspace refusal")
+    assert cell.pos["x"] == 380.0
+
+    jog.type("\x1b[5~")  # PgUp: z +50
+    wait_until(lambda: (CommandKind.JOG, "z+50.0") in kinds(cell), what="z up")
+    jog.type("G")
+    wait_until(lambda: (CommandKind.JOG, "gripper:close") in kinds(cell), what="gripper close")
+    jog.type("h")
+    wait_until(lambda: (CommandKind.HOME, "") in kinds(cell), what="home")
+
+    jog.type("q")
+    assert jog.proc.wait(30) == 0
+    attrs = termios.tcgetattr(jog.slave)
+    assert attrs[3] & termios.ECHO and attrs[3] & termios.ICANON  # terminal restored
+    assert kinds(cell) == [
+        (CommandKind.JOG, "x+10.0"), (CommandKind.JOG, "belt:forward"),
+        (CommandKind.JOG, "belt:stop"), (CommandKind.JOG, "valve:on"),
+        (CommandKind.JOG, "valve:off"), (CommandKind.JOG, "x+50.0"),
+        (CommandKind.JOG, "z+50.0"), (CommandKind.JOG, "gripper:close"), (CommandKind.HOME, ""),
+    ]
+
+
+def test_jog_refused_while_running(server, cell):
+    cell.state = "run"
+    p = Pty([sys.executable, "-m", "cell.ops_cli", "jog", "--socket", str(server.socket_path)])
+    try:
+        assert p.proc.wait(30) == 1
+        wait_until(lambda: "Stop it first" in p.text(), what="the refusal")
+        assert cell.commands == []
+    finally:
+        p.close()
+
+
+def test_jog_disabled_when_cell_starts_meanwhile(jog, cell):
+    wait_until(lambda: "state: idle" in jog.screen(), what="the jog screen")
+    cell.state = "run"  # someone ran `cell start`
+    wait_until(lambda: "state: run" in jog.screen(), what="the run state")
+    jog.type("d")
+    wait_until(lambda: "jog is disabled" in jog.screen(), what="the local refusal")
+    assert cell.commands == []
+    jog.type("q")
+    assert jog.proc.wait(30) == 0
+
+
+def test_jog_without_cell(short_tmp):
+    p = Pty([sys.executable, "-m", "cell.ops_cli", "jog", "--socket", str(short_tmp / "none.sock")])
+    try:
+        assert p.proc.wait(30) == 3
+        wait_until(lambda: "no cell is listening" in p.text(), what="the message")
+    finally:
+        p.close()
+
+
+def test_split_keys():
+    assert split_keys("ab\x1b[C\x1b[5~ \x1bOA") == ["a", "b", "\x1b[C", "\x1b[5~", " ", "\x1b[A"]
