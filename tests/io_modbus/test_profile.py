@@ -1,0 +1,82 @@
+from __future__ import annotations
+
+import pytest
+from hypothesis import given, strategies as st
+
+from cell.confdsl import ConfigError
+from cell.io.profile import Register, list_profiles, load_profile, plan_reads
+
+
+def test_packaged_profiles_load_with_reference_facts() -> None:
+    assert {"encoder-ref", "vfd-ref", "gripper-ref", "vacuum-ref"} <= set(list_profiles())
+    vfd = load_profile("vfd-ref")
+    assert vfd.default_unit == 6
+    cmd = vfd.reg("command")
+    assert (cmd.address, cmd.value_of("run_forward"), cmd.value_of("run_reverse"), cmd.value_of("stop")) == \
+        (0x2000, 0x0012, 0x0022, 0x0001)
+    assert vfd.reg("setpoint").address == 0x2001 and vfd.reg("setpoint").raw_of(52.5) == 5250
+    assert vfd.reg("fault").address == 0x2101 and vfd.reg("output_freq").address == 0x2103
+    enc = load_profile("encoder-ref")
+    assert enc.default_unit == 10 and enc.param("counts_per_wrap") == 51200
+    assert enc.reg("count").decode_raw([0x1234, 0x0001]) == 0x00011234  # low word first
+    assert [r for r, _ in enc.setup] == ["mode", "direction", "sample_ms"]
+    vac = load_profile("vacuum-ref")
+    assert vac.default_unit == 3 and vac.reg("pressure").decode([0xFD12]) == pytest.approx(-75.0)
+    assert load_profile("gripper-ref").default_unit == 2
+
+
+def test_bad_profile_lists_every_problem_with_file_and_line(tmp_path) -> None:
+    f = tmp_path / "bad.yaml"
+    f.write_text(
+        "name: bad\n"
+        "kind: conveyor\n"
+        "registers:\n"
+        "  comand: {address: 0x2000, access: w}\n"
+        "  setpoint: {address: 70000, access: r, widht: 16}\n"
+        "params:\n"
+        "  rated_hz: -1\n")
+    with pytest.raises(ConfigError) as ei:
+        load_profile(f)
+    msg = str(ei.value)
+    assert f"{f}:4:" in msg and "unknown register role" in msg
+    assert f"{f}:5:" in msg and "must be <= 65535" in msg
+    assert "widht: unknown option" in msg
+    assert "role setpoint must be writable" in msg
+    assert "needs register role 'command'" in msg
+    assert f"{f}:7:" in msg and "rated_hz" in msg
+
+
+def test_command_role_must_name_its_values(tmp_path) -> None:
+    f = tmp_path / "d.yaml"
+    f.write_text("name: d\nkind: conveyor\nregisters:\n"
+                 "  command: {address: 1, access: w, values: {run_forward: 1}}\n"
+                 "  setpoint: {address: 2, access: rw}\n")
+    with pytest.raises(ConfigError, match="needs named values: run_reverse, stop"):
+        load_profile(f)
+
+
+def test_technician_profile_by_name_from_search_dir(tmp_path) -> None:
+    (tmp_path / "vfd-other.yaml").write_text(
+        "name: vfd-other\nkind: conveyor\nregisters:\n"
+        "  command: {address: 0x0100, access: w, values: {run_forward: 1, run_reverse: 2, stop: 5}}\n"
+        "  setpoint: {address: 0x0101, access: rw, width: 32, word_order: big, scale: 0.001}\n"
+        "  output_freq: {address: 0x0103, width: 32}\n"
+        "params: {rated_hz: 60}\n")
+    p = load_profile("vfd-other", search=[tmp_path])
+    assert p.param("rated_hz") == 60 and p.reg("setpoint").encode(50.0) == [0, 50000]
+    assert [b.roles for b in plan_reads(p, ["output_freq"])] == [("output_freq",)]
+
+
+def test_plan_reads_never_bridges_gaps() -> None:
+    p = load_profile("gripper-ref")
+    blocks = plan_reads(p, ["position", "moving", "holding", "fault"])
+    assert [(b.address, b.count) for b in blocks] == [(0x0200, 4)]
+    vfd = load_profile("vfd-ref")
+    assert len(plan_reads(vfd, ["fault", "output_freq"])) == 2  # 0x2102 is not read
+
+
+@given(st.integers(min_value=-(1 << 31), max_value=(1 << 31) - 1),
+       st.sampled_from(["big", "little"]))
+def test_register_round_trip_32bit_signed(raw: int, order: str) -> None:
+    r = Register("x", 0, width=32, word_order=order, signed=True)
+    assert r.decode_raw(r.encode_raw(raw)) == raw
