@@ -18,6 +18,7 @@ carry ``"token"`` equal to the contents of a token file.
 from __future__ import annotations
 
 import asyncio
+import collections
 import concurrent.futures
 import dataclasses
 import enum
@@ -612,3 +613,106 @@ class ApiServer:
 
 def _error(req_id: Any, message: str) -> dict[str, Any]:
     return {"id": req_id, "ok": False, "error": message}
+
+
+# ---------------------------------------------------------------- a ready-made handler
+
+_NO_COMMANDS: tuple[Command, ...] = ()
+
+
+class CellBridge:
+    """A :class:`CellHandler` that connects the API threads to the scan without locks in
+    the hot path.
+
+    Scan side, every period: ``drain_commands()`` in *read* (→ ``InputImage.commands``);
+    from slack time: ``publish_status(dict)`` (a reference swap) and, for commands whose
+    outcome ``step`` reported in an event, ``resolve(seq, ok, message)``.
+
+    API side: the CellHandler methods.  With ``outcome_timeout`` set, ``submit`` waits that
+    long for ``resolve`` so a refusal ("x+50 would leave the workspace") reaches the
+    operator as an error reply; without it, commands are acknowledged as queued.
+    """
+
+    def __init__(self, *, stats: Callable[[], dict[str, Any]] | None = None,
+                 recipes_check: Callable[[], dict[str, Any]] | None = None,
+                 recipes_reload: Callable[[int], dict[str, Any]] | None = None,
+                 outcome_timeout: float | None = None, max_pending: int = 64):
+        self._stats = stats
+        self._recipes_check = recipes_check
+        self._recipes_reload = recipes_reload
+        self.outcome_timeout = outcome_timeout
+        self.max_pending = max_pending
+        self._queue: "collections.deque[Command]" = collections.deque()
+        self._status: dict[str, Any] | None = None
+        self._lock = threading.Lock()
+        self._waiting: dict[int, tuple[threading.Event, list[tuple[bool, str]]]] = {}
+
+    # -- scan side ------------------------------------------------------------------
+    def drain_commands(self) -> tuple[Command, ...]:
+        """Commands that arrived since the last call, in arrival order (cheap when none)."""
+        q = self._queue
+        if not q:
+            return _NO_COMMANDS
+        out = []
+        while q:
+            out.append(q.popleft())
+        return tuple(out)
+
+    def publish_status(self, status: dict[str, Any]) -> None:
+        self._status = status  # readers only ever see a whole snapshot
+
+    def resolve(self, seq: int, ok: bool, message: str = "") -> None:
+        """Report what became of command ``seq`` (no-op if nobody waits for it)."""
+        with self._lock:
+            entry = self._waiting.pop(seq, None)
+        if entry is not None:
+            entry[1].append((ok, message))
+            entry[0].set()
+
+    # -- CellHandler ------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        status = self._status
+        if status is None:
+            raise ApiError("the cell is starting and has no status yet; try again in a moment")
+        return status
+
+    def stats(self) -> dict[str, Any]:
+        if self._stats is None:
+            raise ApiError("statistics are not available in this cell")
+        return self._stats()
+
+    def recipes_check(self) -> dict[str, Any]:
+        if self._recipes_check is None:
+            raise ApiError("recipe checking is not available in this cell")
+        return self._recipes_check()
+
+    def recipes_reload(self, seq: int) -> dict[str, Any]:
+        if self._recipes_reload is None:
+            raise ApiError("recipe reload is not available in this cell")
+        return self._recipes_reload(seq)
+
+    def submit(self, cmd: Command) -> dict[str, Any]:
+        status = self._status
+        if (cmd.kind in (CommandKind.JOG, CommandKind.HOME) and status is not None
+                and status.get("state") == "run"):
+            raise ApiError("jog refused: the cell is running; stop it first with `cell stop`")
+        if len(self._queue) >= self.max_pending:
+            raise ApiError(f"the cell has {self.max_pending} commands waiting and takes no "
+                           "more; the scan may be stalled — `journalctl -u cell`")
+        entry: tuple[threading.Event, list[tuple[bool, str]]] | None = None
+        if self.outcome_timeout:
+            entry = (threading.Event(), [])
+            with self._lock:
+                self._waiting[cmd.seq] = entry
+        self._queue.append(cmd)
+        if entry is None:
+            return {"accepted": True, "seq": cmd.seq, "message": f"{cmd.kind.value}: queued"}
+        if not entry[0].wait(self.outcome_timeout):
+            with self._lock:
+                self._waiting.pop(cmd.seq, None)
+            return {"accepted": True, "seq": cmd.seq,
+                    "message": f"{cmd.kind.value}: queued (no outcome reported yet)"}
+        ok, message = entry[1][0]
+        if not ok:
+            raise ApiError(message or f"{cmd.kind.value} refused by the cell")
+        return {"accepted": True, "seq": cmd.seq, "message": message or f"{cmd.kind.value}: done"}
