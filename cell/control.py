@@ -144,10 +144,11 @@ class Controller:
             dev = getattr(inp, name)
             if dev.health is Health.OK:
                 continue
+            err = getattr(dev, "error", "") or getattr(dev, "last_error", "")
             if dev.health is Health.ERROR:
                 reason = FaultReason.ROBOT_ERROR if name == "robot" else FaultReason.DEVICE_ERROR
-                return reason, f"{name}: {dev.error or 'reports an error'}"
-            return FaultReason.DEVICE_LOST, f"{name} is {dev.health.name.lower()}" + (f" ({dev.error})" if dev.error else "")
+                return reason, f"{name}: {err or 'reports an error'}"
+            return FaultReason.DEVICE_LOST, f"{name} is {dev.health.name.lower()}" + (f" ({err})" if err else "")
         if inp.conveyor.fault_code:
             return FaultReason.DEVICE_ERROR, f"conveyor drive fault code {inp.conveyor.fault_code}"
         return None

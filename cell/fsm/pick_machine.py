@@ -180,7 +180,8 @@ class PickMachine:
         st = self.current
         t = self.tuning
         rb = inp.robot
-        if rb.refused and self._refused_before is not None and rb.refused > self._refused_before:
+        if st is not PickState.RETREAT and self._refused_before is not None and rb.refused > self._refused_before:
+            self._refused_before = rb.refused
             return self._fail(now_ns, PickResult.UNREACHABLE, "the robot driver refused a move outside the workspace")
         if now_ns - self.entered_ns > t.state_timeout_ms * 1e6 and st is not PickState.RETREAT:
             return self._fail(now_ns, PickResult.TIMEOUT, f"{st.value} took longer than {t.state_timeout_ms:g} ms")

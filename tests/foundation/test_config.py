@@ -1,0 +1,118 @@
+"""The configuration DSL: the shipped files pass; broken files give file:line:col + option + rule."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from cell.config import ConfigError, load_config
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture()
+def cellcopy(tmp_path: Path) -> Path:
+    shutil.copy(ROOT / "cell.yaml", tmp_path / "cell.yaml")
+    shutil.copytree(ROOT / "recipes", tmp_path / "recipes")
+    return tmp_path
+
+
+def test_shipped_configuration_is_valid() -> None:
+    cfg = load_config(ROOT / "cell.yaml")
+    assert cfg.timing.scan_period_ms == 2.0
+    assert {r.category for r in cfg.recipes} >= {"plastic_bottle", "glass_bottle", "metal_can", "carton", "bag",
+                                                 "fruit", "other"}
+    glass = next(r for r in cfg.recipes if r.category == "glass_bottle")
+    assert glass.force_n == 20 and glass.tool == "gripper"
+    assert next(r for r in cfg.recipes if r.category == "bag").tool == "suction"
+    assert cfg.devices["conveyor"].bus == "rs485"
+    assert cfg.recipe_for("film").category == "bag"
+
+
+def _edit(path: Path, old: str, new: str) -> None:
+    text = path.read_text()
+    assert old in text, old
+    path.write_text(text.replace(old, new, 1))
+
+
+def _line_of(path: Path, needle: str) -> int:
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if needle in line:
+            return i
+    raise AssertionError(needle)
+
+
+# (file relative to the copy, old text, new text, option in the message, words of the rule, line needle)
+BROKEN = [
+    ("cell.yaml", "scan_period_ms: 2.0", "scan_period_ms: fast", "timing.scan_period_ms", "must be a number",
+     "scan_period_ms"),
+    ("cell.yaml", "scan_period_ms: 2.0", "scan_period_ms: 0.1", "timing.scan_period_ms", "must be >= 0.5",
+     "scan_period_ms"),
+    ("cell.yaml", "  watchdog_ms: 100", "  watchdog_ms: 100\n  watchdgo_ms: 5", "timing.watchdgo_ms",
+     "unknown option", "watchdgo_ms"),
+    ("cell.yaml", "bus: rs485,   unit: 6", "bus: rs458,   unit: 6", "devices.conveyor.bus", "not defined under buses",
+     "conveyor:"),
+    ("cell.yaml", "unit: 10, profile", "unit: 300, profile", "devices.encoder.unit", "must be <= 247", "encoder:"),
+    ("cell.yaml", "  width_mm: 600", "  width_mm: [600", "(yaml)", "YAML syntax error", None),
+    ("cell.yaml", "forward: true", "forward: yes please", "belt.forward", "must be true or false", "forward:"),
+    ("cell.yaml", "home: [0, 0, -790]", "home: [0, -790]", "robot.home", "exactly 3 items", "home:"),
+    ("cell.yaml", "safe_z_mm: -880", "safe_z_mm: -990", "robot.safe_z_mm", "inside the workspace", "safe_z_mm"),
+    ("cell.yaml", "detector: classical ", "detector: yolo ", "vision.detector", "must be one of", "detector:"),
+    ("recipes/glass_bottle.yaml", "bin: glass_metal", "bin: glass", "bin", "which cell.yaml does not define", "bin:"),
+    ("recipes/glass_bottle.yaml", "force_n: 20", "force_n: 200", "gripper.force_n", "must be <= 100", "force_n"),
+    ("recipes/glass_bottle.yaml", "opening_margin: 0.08", "opening_margin: 0.25", "gripper.opening_margin",
+     "must be <= 0.1", "opening_margin"),
+    ("recipes/metal_can.yaml", "labels: [metal_can]", "labels: [metal_can, glass_bottle]", "labels",
+     "already claimed", "labels:"),
+    ("recipes/carton.yaml", "tool: suction", "tool: hook", "tool", "must be one of gripper, suction", "tool:"),
+    ("recipes/bag.yaml", "target_kpa: -70", "target_kpa: -90", "suction.target_kpa", "must lie between",
+     "target_kpa"),
+    ("recipes/fruit.yaml", "priority: 3", "priority: 3\ncolour: red", "colour", "unknown option", "colour"),
+]
+
+
+@pytest.mark.parametrize("rel,old,new,option,rule,needle", BROKEN, ids=[b[3] + ":" + b[4] for b in BROKEN])
+def test_broken_file_names_file_line_option_rule(cellcopy: Path, rel: str, old: str, new: str, option: str,
+                                                 rule: str, needle: str | None) -> None:
+    target = cellcopy / rel
+    _edit(target, old, new)
+    with pytest.raises(ConfigError) as err:
+        load_config(cellcopy / "cell.yaml")
+    matching = [p for p in err.value.problems if p.option == option and rule in p.rule]
+    assert matching, f"no problem for {option!r} with {rule!r} in:\n{err.value}"
+    p = matching[0]
+    assert Path(p.file).name == target.name
+    if needle is not None:
+        assert p.line == _line_of(target, needle.split()[0] if needle != "labels:" else needle), str(p)
+    assert str(p).startswith(f"{p.file}:{p.line}:{p.column}: {option}: ")
+
+
+def test_all_errors_of_a_file_are_reported_at_once(cellcopy: Path) -> None:
+    cfg = cellcopy / "cell.yaml"
+    _edit(cfg, "scan_period_ms: 2.0", "scan_period_ms: -1")
+    _edit(cfg, "unit: 10, profile", "unit: 999, profile")
+    _edit(cfg, "forward: true", "forward: 3")
+    with pytest.raises(ConfigError) as err:
+        load_config(cfg)
+    options = {p.option for p in err.value.problems}
+    assert {"timing.scan_period_ms", "devices.encoder.unit", "belt.forward"} <= options
+
+
+def test_missing_required_option_and_section(cellcopy: Path) -> None:
+    cfg = cellcopy / "cell.yaml"
+    _edit(cfg, "  speed_pct: 20.8 ", "  # speed_pct removed ")
+    with pytest.raises(ConfigError) as err:
+        load_config(cfg)
+    assert any(p.option == "belt.speed_pct" and "required" in p.rule for p in err.value.problems)
+
+
+def test_cell_check_command(cellcopy: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from cell.cli import main
+
+    assert main(["check", "--config", str(cellcopy / "cell.yaml")]) == 0
+    assert "recipes (7)" in capsys.readouterr().out
+    _edit(cellcopy / "recipes" / "glass_bottle.yaml", "force_n: 20", "force_n: -5")
+    assert main(["check", "--config", str(cellcopy / "cell.yaml")]) == 1
+    errout = capsys.readouterr().err
+    assert "glass_bottle.yaml:" in errout and "gripper.force_n" in errout

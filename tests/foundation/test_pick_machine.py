@@ -1,0 +1,147 @@
+"""Every transition and exit of the pick machine, on a deterministic stand-in plant (virtual time)."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+from cell.fsm.pick_machine import PickJob, PickResult, PickState
+from cell.image import CommandKind as K, RobotIn
+from cell.simio import SimulatedIO
+
+from .conftest import MS, cmd, make
+
+BELT_MM_S = 100.0
+
+
+def job(tool: str = "gripper", t0: int = 0, window_s: float = 5.0, **kw) -> PickJob:  # noqa: ANN003
+    def track(t: int) -> tuple[float, float]:
+        return (-100.0 + BELT_MM_S * (t - t0) / 1e9, 50.0)
+
+    base = dict(target_id=1, category="carton" if tool == "suction" else "plastic_bottle", tool=tool, track=track,
+                yaw_deg=0.0, grasp_z=-950.0, travel_z=-880.0, bin_xyz=(-473.0, 96.0, -810.0),
+                window_end_ns=t0 + int(window_s * 1e9), opening_mm=70.0, force_n=10.0, close_ms=300.0,
+                weakest_kpa=-60.0, suction_timeout_ms=600.0, suction_dwell_ms=200.0, release_ms=150.0, bin_name="plastic")
+    base.update(kw)
+    return PickJob(**base)
+
+
+def run(cfg, jobs, *, steps=2000, hook=None, width=60.0, vacuum_goal=-70.0):  # noqa: ANN001
+    """Run the controller in run state for `steps` scans of 2 ms; returns (controller, planner, visited states)."""
+    ctl, planner = make(cfg)
+    planner.jobs = list(jobs)
+    io = SimulatedIO(robot_mm_s=3000.0, object_width_mm=width)
+    visited: list[str] = []
+    now = 0
+    for i in range(steps):
+        io.advance(now)
+        if not io.valve:
+            io.vacuum = 0.0
+        inp = io.read()
+        if vacuum_goal != -70.0 and io.valve:
+            inp = replace(inp, vacuum=replace(inp.vacuum, pressure_kpa=vacuum_goal))
+        if i == 0:
+            inp = replace(inp, commands=(cmd(K.START),))
+        if hook is not None:
+            inp = hook(i, now, inp, ctl)
+        out = ctl.step(inp, now)
+        io.write(out)
+        if not visited or visited[-1] != ctl.pick.state:
+            visited.append(ctl.pick.state)
+        now += 2 * MS
+        if planner.outcomes and not planner.jobs and not ctl.pick.busy:
+            break
+    return ctl, planner, visited
+
+
+def test_gripper_pick_ok_visits_every_state(cfg) -> None:
+    ctl, planner, visited = run(cfg, [job()])
+    assert [o.result for o in planner.outcomes] == [PickResult.OK]
+    assert visited == ["approach", "descend", "grasp", "verify", "lift", "place", "release", "idle"]
+    o = planner.outcomes[0]
+    assert set(o.phases_ms) >= {"approach", "descend", "grasp", "lift", "place", "release"}
+    assert o.phases_ms["grasp"] >= 300.0  # the recipe's close dwell
+    assert ctl.picks_ok == 1
+
+
+def test_suction_pick_ok(cfg) -> None:
+    ctl, planner, visited = run(cfg, [job("suction")])
+    assert [o.result for o in planner.outcomes] == [PickResult.OK]
+    assert "grasp" in visited and "release" in visited
+
+
+def test_empty_grasp(cfg) -> None:
+    _, planner, visited = run(cfg, [job()], width=0.0)
+    assert planner.outcomes[0].result is PickResult.EMPTY_GRASP
+    assert "retreat" in visited and "lift" not in visited
+
+
+def test_no_vacuum_within_timeout(cfg) -> None:
+    _, planner, _ = run(cfg, [job("suction")], vacuum_goal=-30.0)
+    o = planner.outcomes[0]
+    assert o.result is PickResult.NO_VACUUM and "-30" in o.reason
+
+
+def _drop_after(state: PickState):  # noqa: ANN202
+    def hook(i, now, inp, ctl):  # noqa: ANN001
+        if ctl.pick.current is state:
+            return replace(inp, gripper=replace(inp.gripper, position_mm=0.0))
+        return inp
+    return hook
+
+
+def test_dropped_during_lift(cfg) -> None:
+    _, planner, _ = run(cfg, [job()], hook=_drop_after(PickState.LIFT))
+    assert planner.outcomes[0].result is PickResult.DROPPED and "lift" in planner.outcomes[0].reason
+
+
+def test_dropped_on_the_way_to_the_bin(cfg) -> None:
+    _, planner, _ = run(cfg, [job()], hook=_drop_after(PickState.PLACE))
+    assert planner.outcomes[0].result is PickResult.DROPPED and "bin" in planner.outcomes[0].reason
+
+
+def test_out_of_window_during_approach(cfg) -> None:
+    _, planner, _ = run(cfg, [job(window_s=0.01)])
+    assert planner.outcomes[0].result is PickResult.OUT_OF_WINDOW
+
+
+def test_out_of_window_during_descent(cfg) -> None:
+    def hook(i, now, inp, ctl):  # noqa: ANN001
+        if ctl.pick.current is PickState.DESCEND and ctl.pick.job is not None:
+            ctl.pick.job = replace(ctl.pick.job, window_end_ns=now - 1)
+        return inp
+    _, planner, _ = run(cfg, [job()], hook=hook)
+    assert planner.outcomes[0].result is PickResult.OUT_OF_WINDOW and "descent" in planner.outcomes[0].reason
+
+
+def test_unreachable_when_the_driver_refuses(cfg) -> None:
+    def hook(i, now, inp, ctl):  # noqa: ANN001
+        if ctl.pick.busy:
+            return replace(inp, robot=replace(inp.robot, refused=1))
+        return inp
+    _, planner, _ = run(cfg, [job()], hook=hook)
+    assert planner.outcomes[0].result is PickResult.UNREACHABLE
+
+
+def test_state_deadline(cfg) -> None:
+    def hook(i, now, inp, ctl):  # noqa: ANN001  (the robot never arrives)
+        return replace(inp, robot=replace(inp.robot, x=400.0, y=400.0, z=-790.0))
+    _, planner, _ = run(cfg, [job(window_s=60)], hook=hook, steps=6000)
+    assert planner.outcomes[0].result is PickResult.TIMEOUT and "approach" in planner.outcomes[0].reason
+
+
+def test_stop_during_a_pick_aborts_it_and_opens_the_tool(cfg) -> None:
+    seen = {}
+
+    def hook(i, now, inp, ctl):  # noqa: ANN001
+        if ctl.pick.current is PickState.LIFT and "stopped" not in seen:
+            seen["stopped"] = True
+            return replace(inp, commands=(cmd(K.STOP),))
+        return inp
+    ctl, planner, _ = run(cfg, [job()], hook=hook)
+    assert planner.outcomes[0].result is PickResult.ABORTED
+    assert not ctl.pick.busy and ctl.cell.state == "idle"
+
+
+def test_two_picks_in_a_row(cfg) -> None:
+    _, planner, _ = run(cfg, [job(), replace(job(), target_id=2)], steps=4000)
+    assert [o.result for o in planner.outcomes] == [PickResult.OK, PickResult.OK]
+    assert [o.target_id for o in planner.outcomes] == [1, 2]

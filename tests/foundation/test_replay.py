@@ -1,0 +1,84 @@
+"""Record → replay gives identical outputs; an altered input is reported at the first differing scan."""
+from __future__ import annotations
+
+import pickle
+from dataclasses import replace
+from pathlib import Path
+
+from cell.bench.synthetic import SyntheticPlanner
+from cell.control import Controller
+from cell.image import CommandKind as K
+from cell.record import Recorder, read_recording, replay
+from cell.simio import SimulatedIO
+
+from .conftest import MS, cmd
+
+
+def _record(cfg, path: Path, scans: int = 1500) -> None:  # noqa: ANN001
+    ctl = Controller(cfg, SyntheticPlanner(cfg, 50), calibrated=True)
+    io = SimulatedIO()
+    rec = Recorder(path, {"config": cfg, "calibration": None, "synthetic": True})
+    now = 10 * MS
+    for i in range(scans):
+        io.advance(now)
+        inp = io.read()
+        if i == 0:
+            inp = replace(inp, commands=(cmd(K.START),))
+        out = ctl.step(inp, now)
+        io.write(out)
+        rec.add(now, inp, out)
+        now += 2 * MS + (i % 7) * 1000  # jitter: the logic uses the measured now
+    rec.close()
+
+
+def _fresh(cfg):  # noqa: ANN001, ANN202
+    return Controller(cfg, SyntheticPlanner(cfg, 50), calibrated=True)
+
+
+def test_recorded_run_replays_identically(cfg, tmp_path: Path) -> None:
+    path = tmp_path / "run.rec"
+    _record(cfg, path)
+    rec = read_recording(path)
+    assert len(rec.records) == 1500 and not rec.torn_tail
+    assert any(r.output.robot for r in rec.records)  # the run did something worth replaying
+    res = replay(rec, _fresh(cfg).step)
+    assert res.first_difference is None and res.scans == 1500
+
+
+def test_altered_input_reports_first_differing_scan(cfg, tmp_path: Path) -> None:
+    path = tmp_path / "run.rec"
+    _record(cfg, path)
+    rec = read_recording(path)
+    k = 400
+    r = rec.records[k]
+    rec.records[k] = replace(r, input=replace(r.input, commands=(cmd(K.STOP),)))
+    res = replay(rec, _fresh(cfg).step)
+    assert res.first_difference == k
+
+
+def test_torn_tail_survives_up_to_last_complete_record(cfg, tmp_path: Path) -> None:
+    path = tmp_path / "run.rec"
+    _record(cfg, path, scans=300)
+    data = path.read_bytes()
+    path.write_bytes(data[:-37])  # a crash mid-write of the last record
+    rec = read_recording(path)
+    assert rec.torn_tail and len(rec.records) == 299
+    assert replay(rec, _fresh(cfg).step).first_difference is None
+
+
+def test_replay_command(cfg, tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    from cell.cli import main
+
+    path = tmp_path / "run.rec"
+    _record(cfg, path, scans=200)
+    assert main(["replay", str(path)]) == 0
+    assert "outputs identical" in capsys.readouterr().out
+    rec = read_recording(path)
+    # rewrite with one altered encoder sample: the replay command reports where
+    r = rec.records[50]
+    rec.records[50] = replace(r, input=replace(r.input, commands=(cmd(K.STOP),)))
+    from cell.record import MAGIC, _frame
+    path.write_bytes(MAGIC + _frame({"kind": "header", **{k: v for k, v in rec.header.items() if k != "kind"}})
+                     + b"".join(_frame((x.now_ns, x.input, x.output)) for x in rec.records))
+    assert main(["replay", str(path)]) == 1
+    assert "differs at scan 50" in capsys.readouterr().out
