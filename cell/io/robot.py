@@ -305,16 +305,17 @@ class RobotDriver:
             prev = (s.x, s.y, s.z) if s.have_pos else None
             s.x, s.y, s.z, s.r = pos.x, pos.y, pos.z, pos.yaw
             s.t_ns, s.have_pos = mid, True
+            # 0.5 mm between polls is above the ±0.1 mm/axis noise of a standing robot
+            changed = prev is not None and math.dist(prev, (pos.x, pos.y, pos.z)) > 0.5
+            pending = False
             if s.target is not None:
                 tx, ty, tz, _ = s.target
                 far = math.dist((pos.x, pos.y, pos.z), (tx, ty, tz)) > 1.0
-                changed = prev is not None and math.dist(prev, (pos.x, pos.y, pos.z)) > 0.3
-                young = mid - s.target_ack_ns < 100_000_000
-                s.moving = far and (changed or young)
-                if not s.moving:
+                young = mid - s.target_ack_ns < 100_000_000  # the move may not have started yet
+                pending = far and (changed or young)
+                if not pending:
                     s.target = None
-            else:
-                s.moving = s.w1_deadline_ns > 0
+            s.moving = s.w1_deadline_ns > 0 or changed or pending
 
     def _read_info(self, conn: RobotConnection) -> None:
         reply, _, _ = self._request(conn, rp.READ_INFO, self.timeout_s)
@@ -381,7 +382,9 @@ class RobotDriver:
             s = self._st
             s.sent += 1
             s.acked_seq = max(s.acked_seq, cmd.seq)
-            if cmd.op is RobotOp.HALT or (target is not None and cmd.wait):
+            if cmd.op is RobotOp.HALT:
+                s.target = None  # still 'moving' while it brakes: the polls show it
+            elif target is not None and cmd.wait:
                 s.target, s.moving = None, False
             elif target is not None and reply.ok:
                 s.target, s.target_ack_ns, s.moving = target, t1, True

@@ -213,3 +213,39 @@ class RobotServer:
                 self._stop.wait(min(max(left, 0.0), 0.01) + 1e-4)
             elif m.wait_idle(0.05):
                 return
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m cell.sim.robot_server``: serve a simulated robot until interrupted."""
+    import argparse
+    import json
+    import sys
+
+    from cell.sim.robot_model import RobotModelParams
+
+    ap = argparse.ArgumentParser(prog="robot-sim", description="simulated Delta robot (reference protocol)")
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--port", type=int, default=43000, help="0 = any free port")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true", help='print {"robot": "host:port"} first')
+    a = ap.parse_args(argv)
+    srv = RobotServer(RobotModel(RobotModelParams(seed=a.seed), t0_ns=time.monotonic_ns()),
+                      a.host, a.port)
+    port = srv.start()
+    if a.json:
+        print(json.dumps({"robot": f"{a.host}:{port}"}), flush=True)
+    else:
+        print(f"simulated robot listening on {a.host}:{port}", flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        srv.stop()
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

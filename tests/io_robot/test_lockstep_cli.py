@@ -1,0 +1,82 @@
+"""Server on a virtual clock (world-simulator mode) and the robot CLI tools."""
+import argparse
+import threading
+
+from cell.image import Health, RobotCommand, RobotOp
+from cell.io import robot_cli
+from cell.io.robot import RobotConnection, RobotDriver
+from cell.kin.motion import DEFAULT_LIMITS, move_time
+from cell.kin.workspace import Workspace
+from cell.sim.robot_model import RobotModel
+from cell.sim.robot_server import RobotServer
+
+from .conftest import wait_until
+
+MS = 1_000_000
+
+
+def test_w1_reply_waits_for_virtual_clock():
+    model = RobotModel()
+    done = []
+    model.add_listener(lambda ev, t, pose: done.append((t, pose)) if ev == "move_done" else None)
+    srv = RobotServer(model, realtime=False)
+    port = srv.start()
+    stop = threading.Event()
+
+    def world():  # advances virtual time only while a move runs, 1 ms per step
+        t = 0
+        while not stop.is_set():
+            if model.moving:
+                t += MS
+                model.advance(t)
+            else:
+                stop.wait(0.001)
+
+    th = threading.Thread(target=world, daemon=True)
+    th.start()
+    c = RobotConnection("127.0.0.1", port)
+    try:
+        reply, _, _ = c.request("<MA:x100,y50,z-900,r0,f100,a100,d100,s0,l1,w1>", 20.0)
+        assert reply.ok
+        assert model.pose() == (100.0, 50.0, -900.0, 0.0)
+        T = move_time((0, 0, -790), (100, 50, -900), DEFAULT_LIMITS)
+        assert len(done) == 1 and abs(done[0][0] - T * 1e9) <= MS
+        # settings persist: a later move without f runs at 100 % too
+        reply, _, _ = c.request("<MA:x0,y0,z-800,w0>", 2.0)
+        assert reply.ok and model.settings.speed == 100
+    finally:
+        stop.set()
+        c.close()
+        srv.stop()
+
+
+def test_restart_on_same_port_keeps_model():
+    model = RobotModel()
+    srv = RobotServer(model)
+    port = srv.start()
+    srv.stop()
+    assert srv.start() == port
+    d = RobotDriver("127.0.0.1", port, Workspace(), poll_hz=100)
+    d.start()
+    try:
+        assert wait_until(lambda: d.snapshot().health is Health.OK)
+    finally:
+        d.stop()
+        srv.stop()
+
+
+def test_cli_registration_and_bench_function(capsys):
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="cmd")
+    robot_cli.register(sub)
+    b = sub.add_parser("bench").add_subparsers(dest="bench")
+    robot_cli.register_bench(b)
+    a = ap.parse_args(["bench", "robot", "-n", "20", "--json"])
+    assert a.func is robot_cli._cmd_bench and a.n == 20
+    with RobotServer(RobotModel()) as srv:
+        res = robot_cli.bench("127.0.0.1", srv.port, 20)
+        assert res["R:p"]["p50_ms"] > 0 and res["submit->ack"]["n"] == 20
+        a = ap.parse_args(["robot-cmd", "--port", str(srv.port), "<R:p>", "<MA:x0,y0,z-2000>"])
+        assert a.func(a) == 1  # the second one is refused by the robot
+    out = capsys.readouterr().out
+    assert "Position:" in out and "ok=False" in out
