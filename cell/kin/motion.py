@@ -68,6 +68,8 @@ _Phase = tuple[float, float, float]
 def _plan_1d(length: float, v0: float, vmax: float, a: float, d: float) -> list[_Phase]:
     """Phases moving a distance ``length`` >= 0 starting at signed speed v0, ending at rest."""
     phases: list[_Phase] = []
+    if abs(v0) < 1e-9:  # denormal speeds would make zero-length phases (and 1/T blow up)
+        v0 = 0.0
     if v0 < 0.0:  # moving away: brake first, then the distance grows
         s = v0 * v0 / (2.0 * d)
         phases.append((-v0 / d, v0, 0.0))
@@ -133,7 +135,7 @@ class _Profile:
 def _profile(length: float, v0: float, vmax: float, a: float, d: float, cyc: bool) -> _Profile:
     # a cycloidal ramp has the same distance/time as a linear one at half the peak acceleration
     k = 0.5 if cyc else 1.0
-    return _Profile(tuple(p for p in _plan_1d(length, v0, vmax, a * k, d * k) if p[0] > 0.0), cyc)
+    return _Profile(tuple(p for p in _plan_1d(length, v0, vmax, a * k, d * k) if p[0] > 1e-12), cyc)
 
 
 def _xyzr(p: Sequence[float]) -> tuple[float, float, float, float]:

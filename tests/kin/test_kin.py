@@ -141,3 +141,22 @@ def test_intercept_time():
     assert move_time(p0, (-300.0 + 104.0 * (t - 1e-3), 0.0, -950.0)) > t - 1e-3
     # never reachable inside the window: object leaves the allowed region first
     assert intercept_time(p0, (550.0, 0, -950), (104.0, 0, 0), allowed=WS.contains) is None
+
+
+def test_from_shipped_config():
+    from pathlib import Path
+
+    from cell.kin.fromconfig import limits_from, workspace_from
+
+    cfg_mod = pytest.importorskip("cell.config")
+    path = Path(__file__).resolve().parents[2] / "cell.yaml"
+    if not path.exists() or not hasattr(cfg_mod, "load_config"):
+        pytest.skip("no shipped cell.yaml / cell.config.load_config")
+    cfg = cfg_mod.load_config(path, with_recipes=False)
+    ws = workspace_from(cfg.robot)
+    lim = limits_from(cfg.robot)
+    assert ws.check(*cfg.robot.home) is None
+    assert ws.check(0, 0, cfg.robot.belt_z_mm) is not None  # the belt itself is below the floor
+    assert lim.v_max <= 5000 and lim.a_max <= 50000
+    for b in cfg.bins.values():
+        assert ws.check(*b.at) is None, b
