@@ -92,15 +92,16 @@ def _xyzr(robot: Any) -> tuple[float, float, float, float]:
 
 
 def default_workspace() -> Callable[..., bool]:
-    """``cell.kin.workspace.Workspace().contains`` (the driver's rules), or a plain box."""
+    """The kinematics module's workspace rules (the driver's), behind the fast front of
+    :mod:`cell.track.reach`; a plain box of the reference server's limits if kin is absent."""
     try:
-        from cell.kin.workspace import Workspace
+        from cell.track.reach import FastWorkspace
+        return FastWorkspace()
     except ImportError:  # kinematics missing: the reference server's own limits
         def box(x: float, y: float, z: float, r: float = 0.0) -> bool:
             c, s = math.cos(math.radians(-30.0)), math.sin(math.radians(-30.0))
             return z >= -960.0 and abs(c * x - s * y) <= 396.0 and abs(s * x + c * y) <= 396.0
         return box
-    return Workspace().contains
 
 
 def track_point(plan: PickPlan, now_ns: int, belt: BeltTracker | None = None,
@@ -192,8 +193,9 @@ class InterceptPolicy(_PolicyBase):
     name = "intercept"
 
     def __init__(self, *args: Any, horizon_s: float = 4.0, iterations: int = 4,
-                 **kwargs: Any) -> None:
+                 max_candidates: int = 16, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        self.max_candidates = max_candidates  # intercepts solved per call at most
         self.horizon_s = horizon_s  # ignore targets that reach the window later than this
         self.iterations = iterations
 
@@ -207,21 +209,31 @@ class InterceptPolicy(_PolicyBase):
         far = up - (v * self.horizon_s if v > 0.0 else 0.0)
         book = self.book
         ranked: list[tuple[int, float, int, Target]] = []
+        queued = TargetState.QUEUED
+        lo = far - s_now  # compare bx0 directly: bx = bx0 + s_now
+        hi = down - s_now
+        moving = v > 1e-6
+        inv_v = 1.0 / v if moving else 0.0
         for t in targets:
-            if t.state is not TargetState.QUEUED or t.id in exclude:
+            if t.state is not queued:
                 continue
-            bx = t.bx0 + s_now
-            if bx > down or bx < far:
+            bx0 = t.bx0
+            if bx0 > hi or bx0 < lo or (exclude and t.id in exclude):
                 continue
             rec = book.get(t.label)
             prio = rec.priority if rec is not None else -1000
-            dl = (down - bx) / v if v > 1e-6 else -bx  # stopped belt: farthest along first
+            dl = (hi - bx0) * inv_v if moving else bx0 - hi  # stopped: farthest along first
             ranked.append((-prio, dl, t.id, t))
         if not ranked:
             return None
         ranked.sort()
         q = _xyzr(robot)
+        budget = self.max_candidates
         for _, _, _, t in ranked:
+            budget -= 1
+            if budget < 0:  # bounded time per call: the rest waits for the next call
+                self._reject("budget")
+                break
             choice = self._tool(t)
             if choice is None:
                 continue
@@ -277,21 +289,25 @@ class InterceptPolicy(_PolicyBase):
             wait = t_enter - tau
             tau = t_enter
         dwell = choice.dwell_s
-        # the whole grasp must end inside the window; then it must be reachable throughout
-        step = 0.1
+        t0 = tau
+        # the whole grasp must end inside the window; then it must be reachable throughout.
+        # Not reachable yet (edge of the workspace): meet it further downstream, in at most
+        # ~8 steps so an unreachable target costs a bounded time.
+        step = max(0.05, (down - bxn - v * (tau + dwell)) / v / 8.0) if v > 1e-6 else 0.0
         while True:
             if bxn + v * (tau + dwell) > down:
-                self._reject("out_of_window")
+                self._reject("unreachable" if tau > t0 else "out_of_window")
                 return None
+            # flange at the meeting point, above it, and where the dwell ends (the lift starts
+            # there; it is checked by the approach height already being within reach)
             a = approach_at(tau)
-            if ws(a[0], a[1], a[2] - app_h) and ws(*a[:3]):
+            if ws(a[0], a[1], a[2] - app_h) and ws(a[0], a[1], a[2]):
                 xe, ye, ze = m.robot(bxn + v * (tau + dwell), by)
-                if ws(xe - ox, ye - oy, ze + h - oz) and ws(xe - ox, ye - oy, ze + h - oz + p.lift_height_mm):
+                if ws(xe - ox, ye - oy, ze + h - oz):
                     break
             if v <= 1e-6:
                 self._reject("unreachable")
                 return None
-            # not reachable yet (edge of the workspace): try meeting it further downstream
             tau += step
             wait += step
         reasons = ("wait",) if wait > 0.0 else ()
@@ -452,6 +468,31 @@ class BaselinePolicy(_PolicyBase):
         if bx >= self._abandon_bx(plan.choice, belt.velocity):
             return "out_of_window"
         return None
+
+
+def track_fn(plan: PickPlan, belt: BeltTracker | None) -> Callable[[int], tuple[float, float]]:
+    """``t_ns -> flange (x, y)`` over the object (tool offset applied), as the pick machine's
+    ``PickJob.track`` wants it; uses the live belt tracker when given."""
+    def track(t_ns: int) -> tuple[float, float]:
+        x, y, _, _ = track_point(plan, 0, belt, at_ns=t_ns)
+        return x, y
+    return track
+
+
+def pick_job_kwargs(plan: PickPlan, belt: BeltTracker | None,
+                    travel_z: float | None = None) -> dict[str, Any]:
+    """The fields of ``cell.fsm.pick_machine.PickJob`` this plan determines (add ``bin_xyz``)."""
+    c = plan.choice
+    return dict(
+        target_id=plan.target_id, category=c.recipe, tool=c.tool, track=track_fn(plan, belt),
+        yaw_deg=plan.r_deg, grasp_z=plan.flange[2],
+        travel_z=plan.approach[2] if travel_z is None else travel_z,
+        window_end_ns=plan.deadline_ns - int(c.dwell_s * 1e9), opening_mm=c.opening_mm,
+        force_n=c.force_n, close_ms=c.dwell_s * 1e3, weakest_kpa=c.suction_weakest_kpa,
+        suction_timeout_ms=c.suction_timeout_s * 1e3, suction_dwell_ms=c.dwell_s * 1e3,
+        release_ms=c.release_s * 1e3, speed_scale=c.speed_scale,
+        lead_ms=plan.lead_ns / 1e6, bin_name=c.bin,
+    )
 
 
 def make_policy(name: str, params: TrackParams, recipes: Mapping[str, RecipeView],

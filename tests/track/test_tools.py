@@ -1,0 +1,110 @@
+import math
+
+import pytest
+
+from cell.track.params import RecipeView, ToolGeometry, TrackParams, recipe_book
+from cell.track.targets import TargetTable
+from cell.track.tools import (
+    choose_tool, flange_for, gripper_yaw, suction_yaw, tool_offset, wrap180,
+)
+
+from .conftest import det, run_belt
+
+T0 = 1_000_000_000
+
+
+def target(bmap, params, **kw):
+    tab = TargetTable(params, bmap)
+    tab.add_detections([det(T0, 0.0, 0.0, **kw)], run_belt(100.0, T0), T0)
+    return tab.values()[0]
+
+
+def test_gripper_opening_margin_and_limits(bmap, params, book):
+    tg = ToolGeometry()
+    t = target(bmap, params, width=60.0)
+    c, why = choose_tool(t, book, params, tg, bmap)
+    assert why == "" and c.tool == "gripper" and c.opening_mm == pytest.approx(66.0)
+    assert c.force_n == 10.0 and c.bin == "plastic"
+    wide = recipe_book([RecipeView("p", frozenset({"plastic_bottle"}), opening_margin=0.5)])
+    c, _ = choose_tool(t, wide, params, tg, bmap)
+    assert c.opening_mm == pytest.approx(66.0)  # margin capped at 10 %
+    t = target(bmap, params, width=125.0)
+    c, _ = choose_tool(t, book, params, tg, bmap)
+    assert c.opening_mm == pytest.approx(130.0)  # capped by the jaw
+    t = target(bmap, params, width=131.0)
+    assert choose_tool(t, book, params, tg, bmap) == (None, "too_wide")
+
+
+def test_glass_force_and_speed_scale(bmap, params, book):
+    t = target(bmap, params, label="glass_bottle")
+    c, _ = choose_tool(t, book, params, ToolGeometry(), bmap)
+    assert c.force_n == 20.0 and c.speed_scale == 0.5 and c.priority == 2
+
+
+def test_suction_recipe(bmap, params, book):
+    t = target(bmap, params, label="bag")
+    c, _ = choose_tool(t, book, params, ToolGeometry(), bmap)
+    assert c.tool == "suction" and c.suction_weakest_kpa == -60 and c.bin == "paper"
+    assert c.dwell_s == pytest.approx(0.2)
+
+
+def test_unknown_low_confidence_and_disabled(bmap, book):
+    tg = ToolGeometry()
+    skip = TrackParams(min_confidence=0.5)
+    rej = TrackParams(min_confidence=0.5, unknown_action="reject", reject_bin="rest")
+    t = target(bmap, skip, label="sock")
+    assert choose_tool(t, book, skip, tg, bmap) == (None, "unknown_label")
+    c, _ = choose_tool(t, book, rej, tg, bmap)
+    assert c.reject and c.bin == "rest" and c.tool == "gripper"
+    t = target(bmap, skip, conf=0.3)
+    assert choose_tool(t, book, skip, tg, bmap) == (None, "low_confidence")
+    assert choose_tool(t, book, rej, tg, bmap)[0].bin == "rest"
+    t = target(bmap, skip, label="fruit")
+    assert choose_tool(t, book, skip, tg, bmap) == (None, "recipe_disabled")
+
+
+@pytest.mark.parametrize("axis", [-170.0, -95.0, -30.0, 0.0, 12.5, 89.0, 135.0, 179.0])
+@pytest.mark.parametrize("r_now", [-150.0, 0.0, 100.0])
+def test_gripper_yaw_closes_across_the_axis(axis, r_now):
+    tg = ToolGeometry()
+    r = gripper_yaw(axis, r_now, tg)
+    assert abs(r) <= tg.r_limit_deg
+    closing = r + tg.gripper_rotation_deg  # tool x = flange rotated by 30°
+    d = (closing - axis) % 180.0
+    assert min(d, 180.0 - d) == pytest.approx(0.0, abs=1e-9)
+    # the nearest equivalent yaw to r_now, unless that one is outside the yaw range
+    for alt in (r - 180.0, r + 180.0):
+        assert abs(alt) > tg.r_limit_deg or abs(r - r_now) <= abs(alt - r_now) + 1e-9
+
+
+def test_gripper_axis_follows_detection_angle(bmap, params, book):
+    # short-edge axis along the board x axis: in the robot frame that is the board x direction
+    t = target(bmap, params, angle=0.0)
+    c, _ = choose_tool(t, book, params, ToolGeometry(), bmap)
+    p0 = bmap.chain(0.0, 0.0, 0.0)
+    p1 = bmap.chain(1.0, 0.0, 0.0)
+    want = math.degrees(math.atan2(p1[1] - p0[1], p1[0] - p0[0]))
+    assert wrap180(c.grasp_axis_deg - want) == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("r", [-120.0, 0.0, 30.0, 90.0])
+def test_suction_offset_puts_the_cup_on_the_target(r):
+    tg = ToolGeometry()
+    target_pt = (100.0, -50.0, -950.0)
+    fx, fy, fz, fr = flange_for("suction", *target_pt, r, tg)
+    c, s = math.cos(math.radians(r)), math.sin(math.radians(r))
+    ox, oy, oz = tg.suction_offset_mm
+    cup = (fx + c * ox - s * oy, fy + s * ox + c * oy, fz + oz)
+    assert cup == pytest.approx(target_pt) and fr == r
+    assert fz == pytest.approx(-930.0)  # the cup is 20 mm below the flange
+    assert math.hypot(fx - target_pt[0], fy - target_pt[1]) == pytest.approx(157.0)
+    assert tool_offset("gripper", r, tg) == (0.0, 0.0, 0.0)
+
+
+def test_suction_yaw_moves_the_flange_inwards_when_needed():
+    tg = ToolGeometry()
+    x, y, z = 380.0, 0.0, -950.0
+    r = suction_yaw(x, y, z, 180.0, tg, in_workspace=lambda x, y, z: math.hypot(x, y) < 300)
+    fx, fy, _, _ = flange_for("suction", x, y, z, r, tg)
+    assert math.hypot(fx, fy) == pytest.approx(380.0 - 157.0)
+    assert suction_yaw(x, y, z, 10.0, tg, in_workspace=lambda x, y, z: True) == 10.0
