@@ -294,7 +294,7 @@ def device_status(inputs: InputImage) -> dict[str, dict[str, Any]]:
 
 
 def build_status(state: str, *, inputs: InputImage, scan: Mapping[str, Any],
-                 fault_reason: str = "", targets: Sequence[Any] = (),
+                 fault_reason: str = "", targets: Sequence[Any] | int = (),
                  last_picks: Sequence[Any] = (), **extra: Any) -> dict[str, Any]:
     """The status shape the CLI and the jog tool read.
 
@@ -305,10 +305,11 @@ def build_status(state: str, *, inputs: InputImage, scan: Mapping[str, Any],
     """
     status: dict[str, Any] = {
         "state": state,
-        "fault": {"active": state == "fault", "reason": fault_reason},
+        # same shape as cell.control.Controller.status(): None, or a dict with the reason
+        "fault": {"reason": fault_reason} if fault_reason or state == "fault" else None,
         "scan": dict(scan),
         "devices": device_status(inputs),
-        "targets": list(targets),
+        "targets": targets if isinstance(targets, int) else list(targets),
         "last_picks": list(last_picks),
     }
     status.update(extra)
@@ -716,3 +717,61 @@ class CellBridge:
         if not ok:
             raise ApiError(message or f"{cmd.kind.value} refused by the cell")
         return {"accepted": True, "seq": cmd.seq, "message": message or f"{cmd.kind.value}: done"}
+
+
+class RuntimeHandler:
+    """A :class:`CellHandler` over the running cell (duck-typed ``cell.runtime.CellRuntime``:
+    ``status() -> dict`` and ``submit(kind, arg) -> seq``).
+
+    ``on_reload(recipes) -> generation`` stages validated recipes for the next pick boundary;
+    ``stats() -> dict`` serves the statistics.  Either may be None until that part exists.
+    """
+
+    def __init__(self, runtime: Any, cfg: Any, *,
+                 on_reload: Callable[[tuple[Any, ...]], int] | None = None,
+                 stats: Callable[[], dict[str, Any]] | None = None):
+        self.runtime = runtime
+        self.cfg = cfg
+        self.on_reload = on_reload
+        self._stats = stats
+        self._reload_lock = threading.Lock()
+
+    def status(self) -> dict[str, Any]:
+        return self.runtime.status()
+
+    def stats(self) -> dict[str, Any]:
+        if self._stats is None:
+            raise ApiError("statistics are not available in this cell")
+        return self._stats()
+
+    def submit(self, cmd: Command) -> dict[str, Any]:
+        if cmd.kind in (CommandKind.JOG, CommandKind.HOME) and self.runtime.status().get("state") == "run":
+            raise ApiError("jog refused: the cell is running; stop it first with `cell stop`")
+        seq = self.runtime.submit(cmd.kind, cmd.arg)
+        return {"accepted": True, "seq": seq, "message": f"{cmd.kind.value}: queued"}
+
+    def _load_recipes(self) -> tuple[tuple[Any, ...], list[str]]:
+        from cell.confdsl import Problems
+        from cell.config import load_recipes
+
+        problems = Problems()
+        recipes = load_recipes(self.cfg.paths.recipes, problems, self.cfg.bins)
+        return recipes, [str(p) for p in problems.items]
+
+    def recipes_check(self) -> dict[str, Any]:
+        recipes, problems = self._load_recipes()
+        return {"valid": not problems, "problems": problems, "folder": str(self.cfg.paths.recipes),
+                "recipes": [r.category for r in recipes] if not problems else []}
+
+    def recipes_reload(self, seq: int) -> dict[str, Any]:
+        with self._reload_lock:  # two reloads at once would race for the generation number
+            recipes, problems = self._load_recipes()
+            if problems:
+                log.error("recipes.reload_refused problems=%s", problems)
+                raise ApiError("recipes not reloaded, the old recipes stay in use:\n  "
+                               + "\n  ".join(problems))
+            if self.on_reload is None:
+                raise ApiError("recipe reload is not available in this cell yet")
+            generation = self.on_reload(recipes)
+        return {"valid": True, "problems": [], "recipes": [r.category for r in recipes],
+                "generation": generation, "message": "recipes valid; applied at the next pick boundary"}

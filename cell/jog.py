@@ -66,9 +66,15 @@ def _num(v: Any) -> float | None:
 
 
 def _dev(status: Mapping[str, Any], name: str) -> Mapping[str, Any]:
+    """A device's fields from devices.<name>, merged over a top-level <name> mapping (the
+    runtime puts the robot position there)."""
     devices = status.get("devices")
     d = devices.get(name) if isinstance(devices, Mapping) else None
-    return d if isinstance(d, Mapping) else {}
+    top = status.get(name)
+    merged: dict[str, Any] = dict(top) if isinstance(top, Mapping) else {}
+    if isinstance(d, Mapping):
+        merged.update(d)
+    return merged
 
 
 @dataclass
@@ -85,6 +91,8 @@ class JogTool:
     valve: bool = False
     _seen_valve: bool | None = None
     _seen_refused: int | None = None
+    _seen_refusal_seq: Any = None
+    _first_poll_done: bool = False
     _last_screen: str = ""
 
     # -- status -------------------------------------------------------------------
@@ -100,6 +108,12 @@ class JogTool:
         if isinstance(v, bool) and v != self._seen_valve:
             self._seen_valve = v
             self.valve = v  # adopt what the device reports when it changes
+        last = self.status.get("last_refusal")  # {"seq": n, "reason": "..."} from step
+        if isinstance(last, Mapping) and last.get("seq") != self._seen_refusal_seq:
+            if self._seen_refusal_seq is not None or self._first_poll_done:
+                self.message = f"refused: {last.get('reason') or 'by the cell'}"
+            self._seen_refusal_seq = last.get("seq")
+        self._first_poll_done = True
         robot = _dev(self.status, "robot")
         refused = robot.get("refused")
         if isinstance(refused, int):
@@ -170,10 +184,12 @@ class JogTool:
         gtxt = f"{gpos:.1f} mm" if gpos is not None else "?"
         ptxt = _num(vac.get("pressure_kpa"))
         vtxt = ("on" if self.valve else "off") + (f" ({ptxt:.0f} kPa)" if ptxt is not None else "")
-        fault = s.get("fault") if isinstance(s.get("fault"), Mapping) else {}
+        fault = s.get("fault")
+        ftxt = ""
+        if isinstance(fault, Mapping) and fault.get("active", True):
+            ftxt = f"   fault: {fault.get('reason') or '?'}"
         lines = [
-            f"cell jog — {self.client.address}   state: {state}"
-            + (f"   fault: {fault.get('reason')}" if fault.get("active") else ""),
+            f"cell jog — {self.client.address}   state: {state}{ftxt}",
             f"position  {pos}{moving}",
             f"belt {belt}   gripper {gtxt}   valve {vtxt}",
             f"step {STEPS_MM[self.step_index]:g} mm / °",

@@ -20,21 +20,32 @@ EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_NOT_RUNNING = 0, 1, 2, 3
 
 
 def config_socket(config_path: str | None) -> str | None:
-    """The socket path from the configuration's ``api: socket:``, if it can be read.
+    """``paths.socket`` of the configuration (relative paths are relative to its folder).
 
-    A local adapter until cell/config.py offers it: a broken or missing configuration must
-    not stop `cell status` from reaching a running cell, so every problem means "unknown".
+    Read leniently on purpose: a broken configuration must not stop `cell status` from
+    reaching a running cell, so any problem here just means "not known".  The file is the
+    one given, else $CELL_CONFIG, else ./cell.yaml (as `cell run`), else /etc/cell/cell.yaml.
     """
-    path = Path(config_path or os.environ.get("CELL_CONFIG") or DEFAULT_CONFIG)
-    try:
-        import yaml
+    if config_path:
+        candidates = [Path(config_path)]
+    elif os.environ.get("CELL_CONFIG"):
+        candidates = [Path(os.environ["CELL_CONFIG"])]
+    else:
+        candidates = [Path("cell.yaml"), Path(DEFAULT_CONFIG)]
+    for path in candidates:
+        try:
+            import yaml
 
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except Exception:
-        return None
-    api = data.get("api") if isinstance(data, dict) else None
-    sock = api.get("socket") if isinstance(api, dict) else None
-    return sock if isinstance(sock, str) and sock else None
+            data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except Exception:
+            continue
+        paths = data.get("paths") if isinstance(data, dict) else None
+        sock = paths.get("socket") if isinstance(paths, dict) else None
+        if not isinstance(sock, str) or not sock:
+            return None
+        p = Path(sock).expanduser()
+        return str(p if p.is_absolute() else path.resolve().parent / p)
+    return None
 
 
 def client_from_args(args: argparse.Namespace) -> ApiClient:
@@ -87,12 +98,25 @@ _DEVICE_SUMMARY: dict[str, tuple[str, ...]] = {
 }
 
 
+def _fault_text(fault: Any) -> str:
+    if not fault:
+        return "no fault"
+    if isinstance(fault, Mapping):
+        if fault.get("active") is False:
+            return "no fault"
+        parts = [str(fault[k]) for k in ("reason", "detail") if fault.get(k)]
+        text = "FAULT: " + (": ".join(parts) or "no reason given")
+        return text + (f" — {fault['advice']}" if fault.get("advice") else "")
+    return f"FAULT: {fault}"
+
+
+def _fmt_entry(v: Any) -> str:
+    return _fmt_items(v) if isinstance(v, Mapping) else _fmt_value(v)
+
+
 def format_status(s: Mapping[str, Any]) -> str:
-    """The human summary of a status reply."""
-    lines = []
-    fault = s.get("fault") if isinstance(s.get("fault"), Mapping) else {}
-    ftxt = f"FAULT: {fault.get('reason') or 'no reason given'}" if fault.get("active") else "no fault"
-    lines.append(f"state: {s.get('state', '?')}    {ftxt}")
+    """The human summary of a status reply (tolerant: prints what it does not know)."""
+    lines = [f"state: {s.get('state', '?')}    {_fault_text(s.get('fault'))}"]
     if isinstance(s.get("scan"), Mapping) and s["scan"]:
         lines.append(f"scan: {_fmt_items(s['scan'])}")
     devices = s.get("devices")
@@ -107,21 +131,21 @@ def format_status(s: Mapping[str, Any]) -> str:
                 {k: v for k, v in d.items() if k not in ("health", "error", "t_ns")}
             health = str(d.get("health", "?"))
             err = f"  error: {d['error']}" if d.get("error") else ""
-            lines.append(f"  {name:<9} {health:<8} {_fmt_items(shown)}{err}")
+            lines.append(f"  {name:<9} {health:<8} {_fmt_items(shown)}{err}".rstrip())
     targets = s.get("targets")
     if isinstance(targets, list):
         lines.append(f"targets: {len(targets)}")
-        for t in targets[:5]:
-            lines.append(f"  {_fmt_items(t) if isinstance(t, Mapping) else _fmt_value(t)}")
+        lines += [f"  {_fmt_entry(t)}" for t in targets[:5]]
+    elif targets is not None:
+        lines.append(f"targets: {_fmt_value(targets)}")
     picks = s.get("last_picks")
     if isinstance(picks, list):
         lines.append(f"last picks: {len(picks)}" + ("" if picks else " (none yet)"))
-        for p in picks[-5:]:
-            lines.append(f"  {_fmt_items(p) if isinstance(p, Mapping) else _fmt_value(p)}")
+        lines += [f"  {_fmt_entry(p)}" for p in picks[-5:]]
     known = {"state", "fault", "scan", "devices", "targets", "last_picks"}
     for k, v in s.items():
         if k not in known:
-            lines.append(f"{k}: {_fmt_items(v) if isinstance(v, Mapping) else _fmt_value(v)}")
+            lines.append(f"{k}: {_fmt_entry(v)}")
     return "\n".join(lines)
 
 
@@ -173,8 +197,11 @@ def cmd_jog(args: argparse.Namespace, client: ApiClient) -> int:
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--socket", default=None,
-                   help="control socket (default: $CELL_SOCKET, the configuration's api.socket, "
-                        "or /run/cell/cell.sock)")
+                   help="control socket (default: $CELL_SOCKET, else paths.socket of the "
+                        "configuration, else /run/cell/cell.sock)")
+    p.add_argument("--config", default=None,
+                   help="configuration to take paths.socket from (default: $CELL_CONFIG, "
+                        "./cell.yaml, /etc/cell/cell.yaml)")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the cell")
 
 

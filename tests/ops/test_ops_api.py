@@ -27,7 +27,7 @@ def test_status_shape(raw, cell):
     assert r["id"] == 1 and r["ok"] is True
     res = r["result"]
     assert res["state"] == "idle"
-    assert res["fault"] == {"active": False, "reason": ""}
+    assert res["fault"] is None
     assert res["scan"]["count"] == 1234
     assert res["devices"]["robot"]["z"] == -790.0
     assert res["devices"]["robot"]["health"] == "ok"

@@ -36,7 +36,7 @@ def test_status_human_and_json(server, cell):
     assert r.returncode == 0
     obj = json.loads(r.stdout)
     assert {"state", "fault", "scan", "devices"} <= set(obj)
-    assert obj["fault"] == {"active": True, "reason": "robot lost: no reply for 500 ms"}
+    assert obj["fault"] == {"reason": "robot lost: no reply for 500 ms"}
     assert obj["devices"]["robot"]["health"] == "ok"
 
 
@@ -71,12 +71,17 @@ def test_not_running(short_tmp):
 def test_socket_from_env_and_config(server, cell, short_tmp):
     # CELL_SOCKET overrides the configuration
     cfg = short_tmp / "cell.yaml"
-    cfg.write_text(f"api:\n  socket: {short_tmp / 'elsewhere.sock'}\n")
+    cfg.write_text(f"paths:\n  socket: {short_tmp / 'elsewhere.sock'}\n")
     r = run("start", env={"CELL_SOCKET": str(server.socket_path), "CELL_CONFIG": str(cfg)})
     assert r.returncode == 0, r.stderr
     # the configuration's api.socket, when nothing overrides it
-    cfg.write_text(f"api:\n  socket: {server.socket_path}\n")
+    cfg.write_text(f"paths:\n  socket: {server.socket_path}\n")
     r = run("stop", env={"CELL_CONFIG": str(cfg)})
+    assert r.returncode == 0, r.stderr
+    # relative to the configuration's folder, given with --config
+    sub = server.socket_path.parent
+    (sub / "cell.yaml").write_text(f"paths:\n  socket: {server.socket_path.name}\n")
+    r = run("status", "--config", str(sub / "cell.yaml"))
     assert r.returncode == 0, r.stderr
     # --socket beats both
     r = run("reset", "--socket", str(short_tmp / "nothing.sock"),
@@ -95,6 +100,22 @@ def test_register_wires_subcommands():
         assert callable(args.func)
     with pytest.raises(SystemExit):
         parser.parse_args(["recipes", "delete"])
+
+
+def test_format_status_runtime_shape():
+    # the shape cell.runtime.CellRuntime.status() produces
+    text = format_status({
+        "state": "fault",
+        "fault": {"reason": "device_lost", "detail": "robot: no reply", "advice": "check the cable"},
+        "pick": "idle", "targets": 3, "picks_ok": 10, "picks_failed": 1,
+        "last_picks": [{"category": "glass", "result": "ok", "reason": ""}],
+        "scan": {"scans": 100, "overruns": 2},
+        "devices": {"robot": {"health": "offline", "error": "connection refused"}},
+        "robot": {"x": 1.5, "y": 0.0, "z": -790.0, "r": 0.0, "refused": 0}})
+    assert "FAULT: device_lost: robot: no reply — check the cable" in text
+    assert "targets: 3" in text and "picks_ok: 10" in text
+    assert "robot     offline" in text and "error: connection refused" in text
+    assert "robot: x 1.5" in text
 
 
 def test_format_status_tolerates_sparse_replies():
