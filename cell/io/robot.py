@@ -267,24 +267,38 @@ class RobotDriver:
     def _serve(self, conn: RobotConnection) -> None:
         next_poll = self.clock()
         next_info = next_poll
+        read_last = False
         while not self._stop.is_set():
-            with self._lock:
-                cmd = self._queue.popleft() if self._queue else None
-                self._busy = cmd is not None
-            if cmd is not None:
-                self._send_command(conn, cmd)
-                with self._lock:
-                    self._busy = False
-                continue
             now = self.clock()
-            if now >= next_info:
-                self._read_info(conn)
-                next_info = now + self.info_period_ns
-            if now >= next_poll:
+            with self._lock:
+                head = self._queue[0] if self._queue else None
+            # polls interleave with commands so a stream of moves cannot starve the position
+            # (only a HALT goes before a due poll) ...
+            # and a slow robot cannot starve the commands: after a read, one command goes
+            may_read = head is None or (head.op is not RobotOp.HALT and not read_last)
+            if may_read and now >= next_poll:
                 self._poll(conn)
                 next_poll = max(next_poll + self.poll_period_ns, now)
+                read_last = True
                 continue
-            self._wake.wait((next_poll - now) / _NS)
+            if may_read and now >= next_info:
+                self._read_info(conn)
+                next_info = now + self.info_period_ns
+                read_last = True
+                continue
+            read_last = False
+            if head is not None:
+                with self._lock:
+                    cmd = self._queue.popleft() if self._queue else None
+                    self._busy = cmd is not None
+                if cmd is not None:
+                    try:
+                        self._send_command(conn, cmd)
+                    finally:
+                        with self._lock:
+                            self._busy = False
+                continue
+            self._wake.wait(max(0.0, (min(next_poll, next_info) - now) / _NS))
             self._wake.clear()
 
     def _request(self, conn: RobotConnection, text: str, timeout_s: float):

@@ -186,3 +186,26 @@ def test_peer_stops_answering_goes_stale_then_recovers(sim):
     assert "timeout" in d.snapshot().last_error
     server.mute = False
     assert wait_until(lambda: d.snapshot().health is Health.OK)
+
+
+def test_stream_of_moves_does_not_starve_position_polls(sim):
+    model, _, driver = sim
+    d = driver(poll_hz=100.0)
+    stamps = set()
+    for i in range(1, 301):  # a scan writing a tracking move every ~1 ms
+        d.submit((mv(i, 100 + (i % 50), 0, -850),))
+        stamps.add(d.snapshot().t_ns)
+        time.sleep(0.001)
+    assert wait_until(lambda: d.pending() == 0)
+    assert len(stamps) >= 5  # the position kept being refreshed while moves streamed
+    assert d.snapshot().health is Health.OK
+    assert d.stats()["coalesced"] + d.stats()["sent"] >= 300
+
+
+def test_sim_garbage_knob_is_a_malformed_fault(sim):
+    model, server, driver = sim
+    d = driver(error_hold_s=10.0)
+    server.garbage = b"<zz>"
+    assert wait_until(lambda: d.snapshot().last_error.startswith("malformed_reply"))
+    server.garbage = None
+    assert wait_until(lambda: d.snapshot().health is Health.ERROR)  # held for error_hold_s
