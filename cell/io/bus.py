@@ -60,11 +60,16 @@ class Bus:
         self._polls: list[Poll] = []
         self._jobs: collections.deque[Job] = collections.deque()
         self._on_connect: list[Callable[[], None]] = []
+        self._fails: dict[int, int] = {}  # unit -> consecutive timeouts
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.connected = False
         self.last_error = ""
+
+    @property
+    def polls(self) -> tuple[Poll, ...]:
+        return tuple(self._polls)
 
     # -- set-up (before start) ---------------------------------------------------------
     def add_poll(self, poll: Poll) -> None:
@@ -98,6 +103,8 @@ class Bus:
     def _run(self) -> None:
         backoff = self.spec.backoff_min_s
         timeouts = 0
+        silent: set[int] = set()  # units that timed out since the last answer from anyone
+        units = {p.unit for p in self._polls}
         min_turn_ns = int(self.spec.min_turn_s * 1e9)
         while not self._stop.is_set():
             if not self.link.connected:
@@ -113,39 +120,45 @@ class Bus:
                 self.last_error = ""
                 backoff = self.spec.backoff_min_s
                 timeouts = 0
+                silent.clear()
+                self._fails.clear()
+                for p in self._polls:
+                    p.next_due_ns = 0
                 for hook in self._on_connect:
                     hook()
             turn_start = time.monotonic_ns()
             self.stats.turns += 1
             lost = self._run_jobs()
-            for poll in self._polls:
+            for poll in self._turn_polls(turn_start):
                 if lost or self._stop.is_set():
                     break
                 now = time.monotonic_ns()
-                if poll.next_due_ns > now:
-                    continue
                 reply = self.link.read(poll.unit, poll.table, poll.address, poll.count)
                 poll.next_due_ns = now + poll.period_ns
                 self.stats.reads += 1
                 if reply.kind == ReplyKind.TIMEOUT:
                     self.stats.timeouts += 1
                     timeouts += 1
-                elif reply.kind == ReplyKind.EXCEPTION:
-                    self.stats.exceptions += 1
+                    silent.add(poll.unit)
+                    self._back_off(poll.unit, now)
+                elif reply.kind in (ReplyKind.OK, ReplyKind.EXCEPTION):
+                    self.stats.exceptions += reply.kind == ReplyKind.EXCEPTION
                     timeouts = 0
-                elif reply.kind == ReplyKind.OK:
-                    timeouts = 0
+                    silent.clear()
+                    self._fails.pop(poll.unit, None)
                 poll.on_reply(reply)
                 if reply.kind == ReplyKind.CONNECTION:
                     lost = True
                     self.last_error = reply.error
                 elif self._jobs:
                     lost = self._run_jobs()
-            if timeouts >= self.spec.drop_after_timeouts:
-                # a half-open TCP connection or a hung gateway: start afresh
+            if timeouts >= self.spec.drop_after_timeouts and silent >= units:
+                # every unit is silent: a half-open TCP connection or a hung gateway, start
+                # afresh (one dead slave on a live RS485 line is not a reason)
                 self.last_error = f"{timeouts} timeouts in a row, reconnecting"
                 self.link.close()
                 timeouts = 0
+                silent.clear()
                 continue
             if lost:
                 self.link.close()
@@ -156,6 +169,23 @@ class Bus:
             delay = (wake_at - time.monotonic_ns()) / 1e9
             if delay > 0 and not self._jobs:
                 self._wait(delay)
+
+    def _turn_polls(self, now: int) -> list[Poll]:
+        """Every-turn polls (period 0, the encoder) plus the most overdue of the slower ones,
+        so a burst of slow reads never holds the encoder back for more than one read each."""
+        fast = [p for p in self._polls if p.period_ns == 0 and p.next_due_ns <= now]
+        due = [p for p in self._polls if p.period_ns > 0 and p.next_due_ns <= now]
+        due.sort(key=lambda p: p.next_due_ns)
+        return fast + due[: self.spec.slow_per_turn]
+
+    def _back_off(self, unit: int, now: int) -> None:
+        """A silent unit is retried less and less often (up to dead_retry_max_s), so one dead
+        slave cannot eat the line: each retry costs a whole timeout."""
+        n = self._fails[unit] = self._fails.get(unit, 0) + 1
+        delay = int(min(self.spec.timeout_s * 2 ** (n - 1), self.spec.dead_retry_max_s) * 1e9)
+        for p in self._polls:
+            if p.unit == unit:
+                p.next_due_ns = max(p.next_due_ns, now + max(delay, p.period_ns))
 
     def _wait(self, seconds: float) -> None:
         self._wake.wait(seconds)

@@ -412,8 +412,11 @@ class Vacuum(ModbusDevice):
         if self.valve_profile is not None:
             vs = self._valve_state
             raw = vs.regs[0] if vs.regs else None
+            now = time.monotonic_ns() if now_ns is None else now_ns
             if vs.error and health == Health.OK:
                 health, err = Health.ERROR, vs.error
+            elif health == Health.OK and now - vs.ok_ns > self.stale_ns:
+                health, err = Health.STALE, f"no fresh valve readback from unit {self.valve_unit}"
         else:
             raw = self._raw("valve")
         valve_on = raw is not None and self._valve.name_of(raw) == "on"

@@ -38,6 +38,8 @@ class BusSpec:
     backoff_max_s: float = 2.0
     min_turn_s: float = 0.002  # a bus turn starts at most this often (0 = back to back)
     drop_after_timeouts: int = 3  # consecutive timeouts on the whole bus -> reconnect
+    dead_retry_max_s: float = 0.5  # a silent unit is retried at least this often
+    slow_per_turn: int = 1  # periodic (non every-turn) reads per bus turn, most overdue first
 
     @property
     def label(self) -> str:
@@ -60,6 +62,7 @@ class Reply:
     regs: tuple[int, ...] = ()
     error: str = ""  # named error, e.g. "ILLEGAL_ADDRESS (0x02)"
     code: int = 0  # Modbus exception code
+    rtt_ns: int = 0  # request-to-reply time: the timestamp is good to +- rtt/2
 
     @property
     def ok(self) -> bool:
@@ -148,9 +151,9 @@ class ModbusLink:
         mid = (t0 + t1) // 2
         if rr.isError():
             code = int(getattr(rr, "exception_code", 0) or 0)
-            return Reply(ReplyKind.EXCEPTION, mid, error=exception_name(code), code=code)
+            return Reply(ReplyKind.EXCEPTION, mid, error=exception_name(code), code=code, rtt_ns=t1 - t0)
         regs = tuple(getattr(rr, "registers", ()) or ())
-        return Reply(ReplyKind.OK, mid, regs=regs)
+        return Reply(ReplyKind.OK, mid, regs=regs, rtt_ns=t1 - t0)
 
 
 __all__ = ["BusSpec", "DRIVERS", "ModbusLink", "Reply", "ReplyKind", "exception_name"]

@@ -265,3 +265,44 @@ def serve_devices(plant: Plant, host: str = "127.0.0.1", port: int = 0, rtu: boo
 
 
 __all__ = ["DevicesHandle", "PtyCable", "REFERENCE_PEERS", "serve_devices"]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m cell.sim.modbus_server``: serve the reference peers until stdin closes or SIGTERM."""
+    import argparse
+    import json
+    import signal
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m cell.sim.modbus_server", description=__doc__.split("\n")[0])
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--port", type=int, default=0, help="Modbus TCP port (0 = any free port)")
+    ap.add_argument("--no-rtu", action="store_true", help="do not serve RTU over a pty")
+    ap.add_argument("--baud", type=int, default=38400, help="wire-time emulation on the pty (0 = none)")
+    ap.add_argument("--json", action="store_true", help='first line: {"modbus": "host:port", "rtu": path}')
+    ap.add_argument("--speed-pct", type=float, default=0.0, help="start with the belt running at this setpoint")
+    args = ap.parse_args(argv)
+    plant = Plant()
+    if args.speed_pct:
+        plant.write("conveyor", "setpoint", args.speed_pct)
+        plant.write("conveyor", "command", "run_forward")
+    h = serve_devices(plant, args.host, args.port, rtu=not args.no_rtu, baud=args.baud)
+    if args.json:
+        print(json.dumps(h.describe()), flush=True)
+    else:
+        for k, v in h.describe().items():
+            print(f"{k}: {v}", flush=True)
+        print("units: " + ", ".join(f"{u}={n}" for u, n in sorted(h.units.items())), flush=True)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
+    try:
+        done.wait()
+    except KeyboardInterrupt:
+        pass
+    h.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -160,3 +160,24 @@ def test_peer_killed_and_restarted_reconnects_and_reasserts(plant, rig_factory) 
         assert rig.buses[0].stats.connects >= 2
     finally:
         h.stop()
+
+
+def test_dead_drive_does_not_starve_the_encoder(peers, rig) -> None:
+    enc, conv = rig["encoder"], rig["conveyor"]
+    assert wait_until(lambda: all_ok(rig))
+    peers.freeze([6])
+    assert wait_until(lambda: conv.snapshot().health == Health.STALE)
+    t = enc.snapshot().t_ns
+    assert wait_until(lambda: enc.snapshot().t_ns > t)
+    assert enc.snapshot().health == Health.OK
+    peers.freeze([6], on=False)
+    assert wait_until(lambda: conv.snapshot().health == Health.OK)
+
+
+def test_whole_line_silent_then_back(peers, rig) -> None:
+    assert wait_until(lambda: all_ok(rig))
+    peers.freeze(None)
+    assert wait_until(lambda: all(d.snapshot().health == Health.STALE for d in rig.devices.values()))
+    peers.freeze(None, on=False)
+    assert wait_until(lambda: all_ok(rig))
+    assert rig.buses[0].stats.timeouts > 0
