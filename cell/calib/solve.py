@@ -163,9 +163,7 @@ def solve_joint(t: Touches) -> CalibResult:
     if s < 0:  # same motion, opposite sign convention of the fit
         theta, s = theta + np.pi, -s
     theta = float(np.arctan2(np.sin(theta), np.cos(theta)))
-    Ke = s / d12
-    if Ke <= 0:
-        raise SolveError("encoder counts run against the belt motion (Ke would be negative); check e1, e2")
+    Ke = s / d12  # negative when the counter counts down as the belt runs forward: still valid
     L1, L2 = Ke * d01, s
     res = CalibResult("joint", T_UR @ T_BU(theta, L1), T_UR, theta, Ke, L1, L2, t.e0, t.e1, t.e2)
     _fill_residuals(res, t)
@@ -192,6 +190,9 @@ def solve(t: Touches, method: str = "joint", residual_warn_mm: float = 1.0) -> C
         res = solve_joint(t)
     else:
         raise SolveError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
+    if res.L1 <= 0:
+        res.warnings.append(f"L1 = {res.L1:.1f} mm: the board did not move downstream from the camera to the "
+                            f"upstream line (e0 and e1 swapped, or the belt ran backwards?)")
     for r in res.residuals:
         if r.norm_mm > residual_warn_mm:
             res.warnings.append(f"{r.name} residual {r.norm_mm:.2f} mm exceeds {residual_warn_mm:g} mm — redo it")
