@@ -1,0 +1,118 @@
+"""The ops parts on the real CellRuntime (in-process stand-in plant): API commands reach the
+scan, and systemd sees READY, watchdog pings while scans run, none while the scan is stuck."""
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import pytest
+
+from cell.api import ApiServer, RuntimeHandler
+from cell.apiclient import ApiClient, CellRefused
+from cell.config import load_config
+from cell.image import InputImage
+from cell.runtime import CellRuntime
+from cell.runtime_cli import SimIOPlant, build_controller
+from cell.sdnotify import Notifier, WatchdogPinger
+
+from conftest import REPO, wait_until
+
+
+class StallablePlant(SimIOPlant):
+    """The stand-in plant whose read() can be made to hang, as a dead bus call would."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self.stall = threading.Event()
+        self.stalled = threading.Event()
+        self.release = threading.Event()
+
+    def read(self) -> InputImage:
+        if self.stall.is_set():
+            self.stalled.set()
+            self.release.wait(30)
+        return super().read()
+
+
+class Datagrams:
+    def __init__(self, path: str):
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(path)
+        self.sock.settimeout(0.05)
+        self.got: list[str] = []
+        self.lock = threading.Lock()
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+        self.thread.start()
+
+    def _loop(self) -> None:
+        while not self.done.is_set():
+            try:
+                msg = self.sock.recv(4096).decode()
+            except socket.timeout:
+                continue
+            with self.lock:
+                self.got.append(msg)
+
+    def snapshot(self) -> list[str]:
+        with self.lock:
+            return list(self.got)
+
+    def close(self) -> None:
+        self.done.set()
+        self.thread.join(5)
+        self.sock.close()
+
+
+def test_runtime_api_and_watchdog(short_tmp, monkeypatch):
+    dg = Datagrams(str(short_tmp / "notify"))
+    monkeypatch.setenv("NOTIFY_SOCKET", str(short_tmp / "notify"))
+    monkeypatch.setenv("WATCHDOG_USEC", "100000")  # ping every 50 ms
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+
+    cfg = load_config(REPO / "cell.yaml")
+    plant = StallablePlant(cfg)
+    rt = CellRuntime(cfg, plant, build_controller(cfg, None, synthetic=True))
+    notifier = Notifier()
+    pinger = WatchdogPinger(notifier)
+    first = threading.Event()
+
+    def slack(_left_ns: int) -> None:
+        if not first.is_set():
+            first.set()
+            notifier.ready("idle")
+        pinger.poll(rt.healthy())
+
+    rt.add_slack_hook(slack)
+    srv = ApiServer(short_tmp / "c.sock", RuntimeHandler(rt, cfg))
+    srv.start()
+    scan = threading.Thread(target=rt.run, kwargs={"install_signals": False}, daemon=True)
+    scan.start()
+    try:
+        wait_until(lambda: dg.snapshot().count("WATCHDOG=1") >= 3, what="three watchdog pings")
+        assert dg.snapshot()[0] == "READY=1\nSTATUS=idle"
+
+        with ApiClient(srv.socket_path, timeout=20) as cl:
+            assert cl.call("status")["state"] == "idle"
+            cl.call("jog", axis="x", delta=10)
+            wait_until(lambda: cl.call("status")["robot"]["x"] == 10.0, what="the jog move")
+            cl.call("start")
+            wait_until(lambda: cl.call("status")["state"] == "run", what="run")
+            with pytest.raises(CellRefused, match="running"):
+                cl.call("jog", axis="x", delta=10)
+
+            plant.stall.set()
+            assert plant.stalled.wait(20)
+            before = len(dg.snapshot())
+            time.sleep(0.5)  # ten ping intervals with the scan stuck
+            assert "WATCHDOG=1" not in dg.snapshot()[before:]
+            # the API still answers while the scan is stuck (its own thread)
+            assert cl.call("status")["state"] == "run"
+    finally:
+        plant.release.set()
+        rt.engine.request_stop()
+        scan.join(20)
+        srv.stop()
+        notifier.close()
+        dg.close()
