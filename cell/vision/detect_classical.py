@@ -45,6 +45,8 @@ class ClassicalConfig:
     split_solidity: float = 0.88  # below this a blob is tried as several objects
     k: int = 7
     model: str = ""  # path to a learnt feature model (.npz); "" = shipped default
+    # Learnt classes that are not targets (leaves, scraps, belt stains): never reported.
+    ignore: tuple[str, ...] = ("distractor",)
 
 
 def _odd(n: int) -> int:
@@ -122,16 +124,16 @@ class ClassicalDetector:
         belt_now = np.median(sub, axis=0).astype(np.float32)
         self._belt = belt_now if self._belt is None else (
             (1 - cfg.belt_alpha) * self._belt + cfg.belt_alpha * belt_now)
-        belt_img = np.empty_like(lab)
-        belt_img[:] = np.round(self._belt).astype(np.uint8)
-        d_belt = cv2.transform(cv2.absdiff(lab, belt_img), self._w.reshape(1, 3))
-        mask = (d_belt > cfg.threshold).astype(np.uint8) * 255
+        b = [float(round(c)) for c in self._belt]
+        d_belt = cv2.transform(cv2.absdiff(lab, (b[0], b[1], b[2], 0.0)), self._w.reshape(1, 3))
+        mask = cv2.threshold(d_belt, cfg.threshold, 255, cv2.THRESH_BINARY)[1]
         if cfg.use_pixel_background:
             if self._bg is None or self._bg.shape != lab.shape:
                 self._bg = lab.astype(np.float32)
             bg8 = cv2.convertScaleAbs(self._bg)
             d_px = cv2.transform(cv2.absdiff(lab, bg8), self._w.reshape(1, 3))
-            mask &= (d_px > cfg.threshold).astype(np.uint8) * 255
+            cv2.bitwise_and(mask, cv2.threshold(d_px, cfg.threshold, 255, cv2.THRESH_BINARY)[1],
+                            dst=mask)
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._k_open)
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, self._k_close)
         if cfg.use_pixel_background and self._bg is not None:
@@ -240,6 +242,8 @@ class ClassicalDetector:
         out = []
         for c in contours:
             cid, conf = self.classify(self.features(frame_bgr, lab, c))
+            if self.names[cid] in self.cfg.ignore:
+                continue
             x, y, w, h = cv2.boundingRect(c)
             out.append(from_min_area_rect(cv2.minAreaRect(c), self.names[cid], conf, cid,
                                           box=(float(x), float(y), float(x + w), float(y + h))))

@@ -34,6 +34,7 @@ class SynthObject:
     angle_deg: float  # long axis direction
     short_mm: float
     long_mm: float
+    oid: int = 0
 
 
 @dataclass(slots=True)
@@ -54,6 +55,7 @@ class SynthBelt:
     _rng: np.random.Generator | None = None
     _t0_ns: int = 0
     _next_x: float = 0.0
+    _spawned: int = 0
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
@@ -75,11 +77,17 @@ class SynthBelt:
             h_mm = self.size[1] * self.mm_per_px
             self.objects.append(SynthObject(
                 lab, self._next_x, float(rng.uniform(ln / 2 + 10, h_mm - ln / 2 - 10)),
-                float(rng.uniform(-60, 60)), s * k, ln * k))
+                float(rng.uniform(-60, 60)), s * k, ln * k, self._spawned + 1))
+            self._spawned += 1
             self._next_x -= self.spacing_mm * float(rng.uniform(0.8, 1.2))
 
     def render(self, t_s: float) -> tuple[np.ndarray, list[tuple[str, float, float, float]]]:
         """Frame at time ``t_s``, and truth ``(label, x_mm, y_mm, angle)`` in image mm."""
+        img, objs = self.render_objects(t_s)
+        return img, [(o.label, o.x_mm, o.y_mm, o.angle_deg) for o in objs]
+
+    def render_objects(self, t_s: float) -> tuple[np.ndarray, list[SynthObject]]:
+        """Frame at time ``t_s`` and the objects drawn, positioned at that time."""
         w, h = self.size
         off = self.speed_mm_s * t_s
         self._spawn(off)
@@ -104,7 +112,8 @@ class SynthBelt:
                 cv2.ellipse(img, (round(centre[0] * 16), round(centre[1] * 16)),
                             (round(axes[0] * 8), round(axes[1] * 8)), ob.angle_deg, 0, 360,
                             colour, -1, cv2.LINE_AA, 4)
-            truth.append((ob.label, x, ob.y_mm, ob.angle_deg))
+            truth.append(SynthObject(ob.label, x, ob.y_mm, ob.angle_deg, ob.short_mm,
+                                     ob.long_mm, ob.oid))
         self.objects = [o for o in self.objects
                         if o.x_mm + off - o.long_mm <= w * self.mm_per_px + 50]
         if self.noise > 0:
@@ -146,3 +155,30 @@ def angle_axis_diff(a: float, b: float) -> float:
     """Smallest difference between two axis directions (180° periodic), degrees."""
     d = math.fmod(a - b, 180.0)
     return abs(d + 180.0 if d < -90 else d - 180.0 if d > 90 else d)
+
+
+class SynthFeed:
+    """The synthetic belt as a benchmark feed (``cell bench vision --source synth``)."""
+
+    def __init__(self, fps: float = 15.0, speed_mm_s: float = 104.0, seed: int = 1) -> None:
+        self.belt = SynthBelt(fps=fps, speed_mm_s=speed_mm_s, seed=seed)
+        self.name = "synth"
+        self.fps = fps
+        self.belt_speed_mm_s = speed_mm_s
+        self.belt_direction_deg = 0.0
+        self.pixel_to_plane = self.belt.px_to_mm
+        self._t0 = time.monotonic_ns()
+
+    def frame(self, t_s: float):  # -> FeedFrame
+        from cell.vision.bench import FeedFrame, TruthObject
+
+        img, objs = self.belt.render_objects(t_s)
+        w_mm = self.belt.size[0] * self.belt.mm_per_px
+        h_mm = self.belt.size[1] * self.belt.mm_per_px
+        truth = []
+        for o in objs:
+            r = o.long_mm / 2 + 2
+            truth.append(TruthObject(o.oid, o.label, o.x_mm, o.y_mm,
+                                     r < o.x_mm < w_mm - r and r < o.y_mm < h_mm - r,
+                                     o.short_mm))
+        return FeedFrame(img, self._t0 + int(t_s * 1e9), tuple(truth))

@@ -1,0 +1,71 @@
+"""Vision subcommands: ``cell bench vision``."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+MODELS = Path(__file__).with_name("models")
+DEFAULT_ONNX = MODELS / "sim-yolo.onnx"
+
+
+def make_detector(kind: str, model: str = "", labels: str = "", threads: int = 1,
+                  conf: float = 0.25):  # -> Detector
+    """The detector named in ``cell.yaml`` (``vision.detector``)."""
+    if kind == "classical":
+        from cell.vision.detect_classical import ClassicalConfig, ClassicalDetector
+
+        return ClassicalDetector(ClassicalConfig(model=model))
+    if kind == "onnx":
+        from cell.vision.detect_onnx import OnnxDetector
+
+        return OnnxDetector(model or DEFAULT_ONNX, labels=labels or None,
+                            intra_threads=threads, inter_threads=1, conf_thres=conf)
+    raise ValueError(f"unknown detector {kind!r}")
+
+
+def make_feed(source: str, scenario: str, seed: int | None = None):  # -> Feed
+    if source == "synth":
+        from cell.vision.synth import SynthFeed
+
+        return SynthFeed(seed=seed or 1)
+    from cell.vision.simfeed import SimFeed
+
+    return SimFeed(scenario, seed=seed)
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from cell.vision.bench import format_table, run_bench, to_json
+    from cell.vision.filter import FilterConfig
+
+    feed = make_feed(args.source, args.scenario, args.seed)
+    det = make_detector(args.detector, args.model, args.labels, args.threads)
+    fcfg = FilterConfig(belt_speed_mm_s=feed.belt_speed_mm_s,
+                        belt_direction_deg=feed.belt_direction_deg, emit=args.emit,
+                        min_confidence=args.min_confidence)
+    r = run_bench(feed, det, seconds=args.seconds, filter_cfg=fcfg)
+    r["detector"] = args.detector
+    r["scenario"] = args.scenario if args.source == "sim" else ""
+    print(to_json(r) if args.json else format_table(r))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """No top-level vision commands yet (the worker is started by ``cell run``)."""
+
+
+def register_bench(bench_sub: argparse._SubParsersAction) -> None:
+    p = bench_sub.add_parser("vision", help="vision chain: fps, latency per stage, accuracy vs truth")
+    p.add_argument("--source", choices=("sim", "synth"), default="sim",
+                   help="frames from the simulator's camera (default) or a synthetic belt")
+    p.add_argument("--detector", choices=("classical", "onnx"), default="classical")
+    p.add_argument("--model", default="", help="ONNX model (default: the shipped sim model) "
+                   "or classical feature model (.npz)")
+    p.add_argument("--labels", default="", help="labels file for an ONNX model without names")
+    p.add_argument("--threads", type=int, default=2, help="ONNX intra-op threads")
+    p.add_argument("--scenario", default="paper-clean")
+    p.add_argument("--seconds", type=float, default=20.0, help="seconds of camera time")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--emit", choices=("confirm", "exit"), default="confirm")
+    p.add_argument("--min-confidence", type=float, default=0.3)
+    p.add_argument("--json", action="store_true", help="one JSON object")
+    p.set_defaults(func=_bench)
