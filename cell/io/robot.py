@@ -294,6 +294,12 @@ class RobotDriver:
                 if cmd is not None:
                     try:
                         self._send_command(conn, cmd)
+                    except _Fault:
+                        raise
+                    except Exception as e:  # a nonsense command must not kill the driver
+                        with self._lock:
+                            self._st.refused += 1
+                        self._fault(rp.FAULT_REFUSED, f"bad command {str(cmd)[:80]}: {e!r}", count=False)
                     finally:
                         with self._lock:
                             self._busy = False
@@ -352,8 +358,8 @@ class RobotDriver:
         if not (fresh and still):
             return None, "MI needs a fresh position of a robot standing still"
         for v in (cmd.x, cmd.y, cmd.z, cmd.r):
-            if not math.isfinite(v):
-                return None, f"MI step is not finite ({v!r})"
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+                return None, f"MI step is not a finite number ({str(v)[:40]!r})"
         c, sn = math.cos(math.radians(base[3])), math.sin(math.radians(base[3]))
         return (base[0] + c * cmd.x - sn * cmd.y, base[1] + sn * cmd.x + c * cmd.y,
                 base[2] + cmd.z, base[3] + cmd.r), ""
@@ -365,8 +371,10 @@ class RobotDriver:
             target, why = self._absolute(cmd)
             if target is not None:
                 # check exactly what goes on the wire (the format keeps 4 decimals)
-                target = tuple(round(v, 4) if math.isfinite(v) else v for v in target)  # type: ignore[assignment]
                 why = self.workspace.check(*target) or ""
+                if not why:
+                    target = tuple(round(float(v), 4) for v in target)  # type: ignore[assignment]
+                    why = self.workspace.check(*target) or ""
             if target is None or why:
                 with self._lock:
                     self._st.refused += 1

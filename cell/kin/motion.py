@@ -23,7 +23,7 @@ figures).  Units: mm, s, degrees.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 from cell.kin.delta import HORNET_565, DeltaGeometry, joint_rates
@@ -222,7 +222,7 @@ def move_time(p0: Sequence[float], p1: Sequence[float], limits: MotionLimits = D
 def intercept_time(p0: Sequence[float], target0: Sequence[float], velocity: Sequence[float],
                    limits: MotionLimits = DEFAULT_LIMITS, v0: Sequence[float] = (0.0, 0.0, 0.0, 0.0),
                    t_max: float = 5.0, step: float = 0.01, tol: float = 1e-5,
-                   allowed=None) -> float | None:
+                   allowed: Callable[..., bool] | None = None) -> float | None:
     """Smallest t in [0, t_max] with move_time(p0, target(t)) <= t, target(t) = target0 + velocity*t.
 
     ``allowed``, if given, is a predicate on the target point (e.g. ``Workspace.contains``);

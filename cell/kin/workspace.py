@@ -40,9 +40,13 @@ class Workspace:
 
     def check(self, x: float, y: float, z: float, r: float = 0.0) -> str | None:
         """None if the target is allowed, else the reason (names the violated limit)."""
+        vals = []
         for name, v in (("x", x), ("y", y), ("z", z), ("r", r)):
-            if not isinstance(v, (int, float)) or not math.isfinite(v):
-                return f"{name} is not a finite number ({v!r})"
+            f = _finite(v)
+            if f is None:
+                return f"{name} is not a finite number ({str(v)[:40]!r})"
+            vals.append(f)
+        x, y, z, r = vals
         if z < self.z_floor:
             return f"z {z:.3f} below z_floor {self.z_floor:.3f}"
         if z > self.z_ceiling:
@@ -63,6 +67,17 @@ class Workspace:
 
     def contains(self, x: float, y: float, z: float, r: float = 0.0) -> bool:
         return self.check(x, y, z, r) is None
+
+
+def _finite(v: object) -> float | None:
+    """v as a finite float, or None (NaN, inf, huge ints, strings, None, ...)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
 
 
 def rotate_z(x: float, y: float, deg: float) -> tuple[float, float]:

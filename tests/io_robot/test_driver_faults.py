@@ -94,10 +94,16 @@ nums = st.one_of(
     st.floats(-1200, 1200),
     st.sampled_from([0.0, -960.0, -960.0001, 396.0, 565.0, -700.0, 1e308, -1e308, 360.0, 360.0001]),
 )
+# callers that ignore the type hints too: None, strings, bools, ints too big for a float
+weird = st.one_of(st.none(), st.text(max_size=5), st.booleans(), st.integers(-10**400, 10**400))
+anyv = st.one_of(nums, nums, nums, weird)
+pct = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**6, 10**6), weird)
 cmd = st.builds(
-    lambda op, seq, x, y, z, r, w: RobotCommand(op, seq, x=x, y=y, z=z, r=r, wait=w),
-    st.sampled_from([RobotOp.MOVE, RobotOp.MOVE, RobotOp.MOVE_REL, RobotOp.HALT]),
-    st.integers(0, 10**6), nums, nums, st.one_of(nums, st.floats(-1000, -650)), nums, st.booleans(),
+    lambda op, seq, x, y, z, r, w, f, sc: RobotCommand(op, seq, x=x, y=y, z=z, r=r, wait=w,
+                                                       speed_pct=f, scurve=sc),
+    st.sampled_from([RobotOp.MOVE, RobotOp.MOVE, RobotOp.MOVE_REL, RobotOp.HALT, RobotOp.POWER]),
+    st.integers(0, 10**6), anyv, anyv, st.one_of(anyv, st.floats(-1000, -650)), anyv, st.booleans(),
+    st.one_of(st.just(100.0), pct), st.one_of(st.just(0), st.integers(-5, 20)),
 )
 
 
@@ -121,6 +127,7 @@ def test_no_out_of_workspace_move_reaches_the_socket(guarded, cmds):
     for t in _wire_targets(srv.recorded()):
         assert all(math.isfinite(v) for v in t)
         assert WS.check(*t) is None, t
+    assert d._thread is not None and d._thread.is_alive()  # nothing the caller sent killed it
 
 
 def test_guard_lets_valid_moves_through(guarded):
