@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Iterable, Iterator
 
-from cell.image import Detection
+from cell.image import Detection, Event
 from cell.track.belt import BeltTracker
 from cell.track.frame import BeltMap
 from cell.track.params import TrackParams
@@ -76,6 +76,10 @@ class GoneRecord:
             ("t_gone_ns", self.t_gone_ns), ("hits", self.hits), ("attempts", self.attempts),
             ("width_mm", self.width_mm), ("length_mm", self.length_mm),
         )
+
+    def event(self) -> Event:
+        """``target.gone`` for the statistics writer (cell.stats)."""
+        return Event("target.gone", self.as_event_fields())
 
 
 class TargetTable:
@@ -263,6 +267,8 @@ class TargetTable:
         t.state = state
         t.reason = reason
         del self._targets[t.id]
+        if len(self._gone) >= 4096:  # nobody drains: keep the newest, never grow unbounded
+            del self._gone[:1024]
         self._gone.append(GoneRecord(
             id=t.id, label=t.label, confidence=t.confidence, state=str(state), reason=reason,
             t_first_ns=t.t_first_ns, t_gone_ns=now_ns, hits=t.hits, attempts=t.attempts,
