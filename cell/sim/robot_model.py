@@ -19,7 +19,7 @@ import math
 import random
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from cell.kin.delta import HORNET_565, DeltaGeometry, inverse
 from cell.kin.motion import DEFAULT_LIMITS, MotionLimits, Trajectory, plan

@@ -2,7 +2,7 @@
 import argparse
 import threading
 
-from cell.image import Health, RobotCommand, RobotOp
+from cell.image import Health
 from cell.io import robot_cli
 from cell.io.robot import RobotConnection, RobotDriver
 from cell.kin.motion import DEFAULT_LIMITS, move_time

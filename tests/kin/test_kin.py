@@ -3,7 +3,7 @@ import math
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from cell.kin.delta import HORNET_565, DeltaGeometry, forward, inverse
+from cell.kin.delta import DeltaGeometry, forward, inverse
 from cell.kin.motion import DEFAULT_LIMITS, MotionLimits, intercept_time, move_time, plan
 from cell.kin.workspace import Workspace
 
