@@ -390,7 +390,8 @@ class ApiServer:
     def __init__(self, socket_path: Path | str, handler: CellHandler, *,
                  tcp_port: int | None = None, token_file: Path | str | None = None,
                  max_line: int = MAX_LINE, max_clients: int = MAX_CLIENTS,
-                 call_timeout: float = 10.0, jog_limits: JogLimits = JogLimits()):
+                 call_timeout: float = 10.0, jog_limits: JogLimits = JogLimits(),
+                 watch: Path | str | None = None, watch_interval: float = 2.0):
         if tcp_port is not None and token_file is None:
             raise ApiStartError("the TCP API listener needs a token file (api.token_file)")
         self.socket_path = Path(socket_path)
@@ -410,6 +411,11 @@ class ApiServer:
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._inode = 0
         self._failure: BaseException | None = None
+        self.watch = Path(watch) if watch is not None else None  # recipes folder to watch
+        self.watch_interval = watch_interval
+        self.last_reload: dict[str, Any] | None = None  # outcome of the last automatic reload
+        self._reloading = False
+        self._watch_start: tuple[tuple[str, int, int], ...] = ()
 
     # -- lifecycle ------------------------------------------------------------
     def start(self) -> None:
@@ -436,6 +442,7 @@ class ApiServer:
             if tcp_sock is not None:
                 tcp_sock.close()
             raise
+        self._watch_start = self._signature() if self.watch is not None else ()
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=4,
                                                            thread_name_prefix="cell-api-call")
         ready = threading.Event()
@@ -500,8 +507,12 @@ class ApiServer:
         if tcp_sock is not None:
             servers.append(await asyncio.start_server(
                 lambda r, w: self._client(r, w, tcp=True), sock=tcp_sock))
+        watcher = asyncio.ensure_future(self._watch_loop()) if self.watch is not None else None
         ready.set()
         await self._stop_event.wait()
+        if watcher is not None:
+            watcher.cancel()
+            await asyncio.gather(watcher, return_exceptions=True)
         for srv in servers:
             srv.close()
         for task in list(self._clients):
@@ -510,6 +521,74 @@ class ApiServer:
             await asyncio.gather(*self._clients, return_exceptions=True)
         for srv in servers:
             await srv.wait_closed()
+
+    # -- automatic recipe reloads (SIGHUP, file changes) ------------------------------
+    def request_reload(self, source: str = "SIGHUP") -> None:
+        """Ask for a recipe reload; safe from a signal handler and from any thread.
+
+        The reload (validation included) runs in the API's worker pool, never in the
+        caller: a SIGHUP lands in the main thread, which may be the scan.
+        """
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+        try:
+            loop.call_soon_threadsafe(self._start_reload, source)
+        except RuntimeError:
+            pass  # loop shutting down
+
+    def install_sighup(self) -> None:
+        """Reload the recipes on SIGHUP (`systemctl reload cell`); call from the main thread."""
+        import signal
+
+        signal.signal(signal.SIGHUP, lambda *_: self.request_reload("SIGHUP"))
+
+    def _start_reload(self, source: str) -> None:
+        if self._reloading:
+            return  # one at a time; the running one reads the files anew anyway
+        self._reloading = True
+        asyncio.ensure_future(self._reload(source))
+
+    async def _reload(self, source: str) -> None:
+        self._seq += 1
+        seq = self._seq
+        loop = asyncio.get_running_loop()
+        assert self._pool is not None
+        try:
+            result = await loop.run_in_executor(self._pool, self.handler.recipes_reload, seq)
+            self.last_reload = {"source": source, "ok": True, "seq": seq,
+                                "generation": (result or {}).get("generation")}
+            log.info("recipes.reload source=%s seq=%s ok", source, seq)
+        except Exception as e:  # ApiError carries the validation problems
+            self.last_reload = {"source": source, "ok": False, "seq": seq, "error": str(e)}
+            log.error("recipes.reload source=%s seq=%s refused: %s", source, seq, e)
+        finally:
+            self._reloading = False
+
+    def _signature(self) -> tuple[tuple[str, int, int], ...]:
+        assert self.watch is not None
+        try:
+            files = sorted(self.watch.glob("*.yaml"))
+            return tuple((f.name, st.st_mtime_ns, st.st_size) for f in files
+                         for st in (f.stat(),))
+        except OSError:
+            return ()
+
+    async def _watch_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        assert self._pool is not None
+        current = self._watch_start  # taken in start(): edits right after start() count
+        pending = None
+        while True:
+            await asyncio.sleep(self.watch_interval)
+            sig = await loop.run_in_executor(self._pool, self._signature)
+            if sig == current:
+                pending = None
+            elif sig == pending:  # unchanged for one interval: the editor is done writing
+                current, pending = sig, None
+                self._start_reload("file change")
+            else:
+                pending = sig
 
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
                       tcp: bool) -> None:
@@ -735,9 +814,13 @@ class RuntimeHandler:
         self.on_reload = on_reload
         self._stats = stats
         self._reload_lock = threading.Lock()
+        self.last_reload: dict[str, Any] | None = None
 
     def status(self) -> dict[str, Any]:
-        return self.runtime.status()
+        st = self.runtime.status()
+        if self.last_reload is not None:
+            st = {**st, "recipes_reload": self.last_reload}
+        return st
 
     def stats(self) -> dict[str, Any]:
         if self._stats is None:
@@ -768,10 +851,13 @@ class RuntimeHandler:
             recipes, problems = self._load_recipes()
             if problems:
                 log.error("recipes.reload_refused problems=%s", problems)
+                self.last_reload = {"seq": seq, "ok": False, "problems": problems}
                 raise ApiError("recipes not reloaded, the old recipes stay in use:\n  "
                                + "\n  ".join(problems))
             if self.on_reload is None:
                 raise ApiError("recipe reload is not available in this cell yet")
             generation = self.on_reload(recipes)
+            self.last_reload = {"seq": seq, "ok": True, "generation": generation,
+                                "recipes": [r.category for r in recipes]}
         return {"valid": True, "problems": [], "recipes": [r.category for r in recipes],
                 "generation": generation, "message": "recipes valid; applied at the next pick boundary"}

@@ -126,3 +126,52 @@ def test_jog_against_runtime_shape(rig):
     finally:
         p.close()
     assert rt.submitted == [(CommandKind.JOG, "x+50.0"), (CommandKind.JOG, "x+50.0")]
+
+
+def test_reload_on_file_change(short_tmp, cfg):
+    import os
+    import signal
+
+    rt = FakeRuntime()
+    staged: list[tuple[Any, ...]] = []
+    handler = RuntimeHandler(rt, cfg, on_reload=lambda r: staged.append(r) or len(staged))
+    srv = ApiServer(short_tmp / "c.sock", handler, watch=cfg.paths.recipes, watch_interval=0.05)
+    srv.start()
+    try:
+        f = cfg.paths.recipes / "glass_bottle.yaml"
+        f.write_text(f.read_text().replace("priority: 7", "priority: 6"))
+        wait_until(lambda: len(staged) == 1, what="the reload after a file change")
+        assert {r.priority for r in staged[0] if r.category == "glass_bottle"} == {6}
+        assert srv.last_reload["ok"] and srv.last_reload["source"] == "file change"
+
+        # an invalid edit: refused, old recipes kept, the error in the log and the status
+        f.write_text(f.read_text().replace("priority: 6", "priority: high"))
+        wait_until(lambda: srv.last_reload["ok"] is False, what="the refused reload")
+        assert len(staged) == 1 and "priority" in srv.last_reload["error"]
+        with ApiClient(srv.socket_path, timeout=20) as cl:
+            rr = cl.call("status")["recipes_reload"]
+        assert rr["ok"] is False and any("glass_bottle.yaml" in p for p in rr["problems"])
+
+    finally:
+        srv.stop()
+
+
+def test_reload_on_sighup(short_tmp, cfg):
+    import os
+    import signal
+
+    rt = FakeRuntime()
+    staged: list[tuple[Any, ...]] = []
+    handler = RuntimeHandler(rt, cfg, on_reload=lambda r: staged.append(r) or len(staged))
+    old = signal.getsignal(signal.SIGHUP)
+    with ApiServer(short_tmp / "c.sock", handler) as srv:  # no file watching here
+        try:
+            srv.install_sighup()
+            f = cfg.paths.recipes / "glass_bottle.yaml"
+            f.write_text(f.read_text().replace("priority: 7", "priority: 5"))
+            os.kill(os.getpid(), signal.SIGHUP)  # `systemctl reload cell`
+            wait_until(lambda: len(staged) == 1, what="the reload after SIGHUP")
+            assert {r.priority for r in staged[0] if r.category == "glass_bottle"} == {5}
+            assert srv.last_reload == {"source": "SIGHUP", "ok": True, "seq": 1, "generation": 1}
+        finally:
+            signal.signal(signal.SIGHUP, old)
