@@ -76,10 +76,17 @@ class BeltTracker:
         t_last = ts[i_last]
         c_last = cs[i_last]
         t_min = t_last - self._window_ns
+        # a fast encoder (2 ms) puts ~50 samples in the window: use every stride-th so the
+        # fit costs ~16 points whatever the sample rate
+        dt_last = t_last - ts[(i_last - 1) % cap]
+        stride = int(self._window_ns / dt_last) // 16 if dt_last > 0 else 1
+        if stride < 1:
+            stride = 1
         sx = sy = sxx = sxy = 0.0
         k = 0
+        j = 0  # samples walked back
         i = i_last
-        while k < n:
+        while j < n:
             t = ts[i]
             if k >= 2 and t < t_min:
                 break
@@ -90,7 +97,8 @@ class BeltTracker:
             sxx += x * x
             sxy += x * y
             k += 1
-            i = (i - 1) % cap
+            j += stride
+            i = (i - stride) % cap
         den = k * sxx - sx * sx
         if den <= 0.0:
             return

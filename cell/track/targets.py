@@ -133,21 +133,24 @@ class TargetTable:
         m = self.map
         theta = m.frame.theta
         r2 = self._r2
+        rad = self.params.duplicate_radius_mm
+        targets = self._targets
         for d in detections:
             s_e = belt.position_at(d.t_exposure_ns)
             bxb, by = m.board_to_belt(d.x_mm, d.y_mm)
             bx0 = bxb - s_e
+            te = d.t_exposure_ns
+            tid = d.track_id
             best: Target | None = None
             best_d2 = r2
-            for t in self._targets.values():
-                if t.state is TargetState.PICKED or t.state is TargetState.MISSED:
-                    continue
-                if d.track_id and t.track_id == d.track_id:
+            # (picked / missed targets are removed at once, so every entry is live)
+            for t in targets.values():
+                if tid and t.track_id == tid:
                     best = t  # the vision worker already knows it is the same object
                     break
-                if t.t_last_ns == d.t_exposure_ns:
-                    continue  # already has a detection from this frame: a different object
                 dx = t.bx0 - bx0
+                if dx > rad or dx < -rad or t.t_last_ns == te:
+                    continue  # too far, or already seen in this frame: a different object
                 dy = t.by - by
                 d2 = dx * dx + dy * dy
                 if d2 <= best_d2:

@@ -1,0 +1,150 @@
+"""``cell bench track``: per-call cost of the tracker and scheduler with N targets on the belt.
+
+Synthetic, deterministic inputs (the simulator's nominal geometry, a 104 mm/s belt sampled
+every 2 ms, N targets spread over the approach zone and the pick window).  Each figure is the
+best of several repeats of many calls (``time.perf_counter_ns``), i.e. the host's cost without
+the noise of other processes; the median is printed beside it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from cell.image import Detection
+from cell.track.belt import BeltTracker
+from cell.track.frame import BeltMap
+from cell.track.params import BeltFrame, RecipeView, TrackParams, recipe_book
+from cell.track.schedule import InterceptPolicy, Stage, track_point
+from cell.track.targets import TargetTable
+
+KE = 200.0 / 1024.0
+
+
+def nominal_frame() -> BeltFrame:
+    """The simulator's nominal cell: F_B (z into the belt) → robot = Rz(−60°)·Rx(180°) + t."""
+    a = math.radians(-60.0)
+    R = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0],
+                  [0.0, 0.0, 1.0]]) @ np.diag([1.0, -1.0, -1.0])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = (-530.5375, 1038.9290, -967.0)
+    return BeltFrame(T_BR=T, theta=math.radians(2.0), Ke=KE, L1=800.0, L2=750.0)
+
+
+def default_book() -> dict[str, RecipeView]:
+    return recipe_book([
+        RecipeView("plastic", frozenset({"plastic_bottle"}), bin="plastic", force_n=10.0),
+        RecipeView("glass", frozenset({"glass_bottle"}), bin="glass_metal", force_n=20.0,
+                   priority=1, speed_scale=0.6),
+        RecipeView("metal", frozenset({"metal_can"}), bin="glass_metal"),
+        RecipeView("paper", frozenset({"carton", "bag"}), tool="suction", bin="paper"),
+    ])
+
+
+def _time(fn: Callable[[], Any], number: int, repeat: int) -> tuple[float, float]:
+    runs = []
+    for _ in range(repeat):
+        t0 = time.perf_counter_ns()
+        for _ in range(number):
+            fn()
+        runs.append((time.perf_counter_ns() - t0) / number / 1e3)
+    return min(runs), statistics.median(runs)
+
+
+def run(n_targets: int = 50, number: int = 300, repeat: int = 5) -> dict[str, Any]:
+    frame = nominal_frame()
+    bmap = BeltMap(frame)
+    params = TrackParams(max_targets=max(64, n_targets))
+    book = default_book()
+    v = 104.0
+    t0 = 1_000_000_000
+    belt = BeltTracker(KE, capacity=params.belt_history)
+    t = t0
+    for _ in range(1500):  # 3 s of 2 ms samples
+        belt.update(t, v * (t - t0) * 1e-9 / KE)
+        t += 2_000_000
+    now = t
+    table = TargetTable(params, bmap)
+    labels = ("plastic_bottle", "glass_bottle", "metal_can", "carton")
+    # spread along the belt from 400 mm before the window to its end, across ±200 mm
+    s_now = belt.position_at(now)
+    c, s = bmap.c, bmap.s
+    dets = []
+    for k in range(n_targets):
+        bx_now = 400.0 + (1500.0 - 400.0) * k / max(1, n_targets - 1)
+        by = -200.0 + (k * 53) % 400
+        te = now - 100_000_000
+        bx_e = bx_now - (s_now - belt.position_at(te))
+        dets.append(Detection(te - k, labels[k % 4], 0.9, 0.0, 0.0, c * bx_e - s * by,
+                              s * bx_e + c * by, 15.0 * k, 60.0, 180.0))
+    table.add_detections(dets, belt, now)
+    assert len(table) == n_targets, len(table)
+    pol = InterceptPolicy(params, book, bmap)
+    robot = (0.0, 0.0, -790.0, 0.0)
+    plan = pol.choose(now, robot, table, belt)
+    assert plan is not None
+    tick = [now]
+
+    def upd() -> None:
+        tick[0] += 2_000_000
+        belt.update(tick[0], v * (tick[0] - t0) * 1e-9 / KE)
+
+    # 10 new detections of objects already known (the duplicate path: 50 comparisons each)
+    again = dets[:10]
+    scratch = TargetTable(params, bmap)
+    scratch.add_detections(dets, belt, now)
+    frame_no = [0]
+
+    def merge10() -> None:
+        # a new frame each call (one detection per target per exposure), same objects
+        # (a later exposure; the board point moved by the belt travel in between)
+        frame_no[0] += 1
+        dt = frame_no[0] * 1_000
+        out = []
+        for d in again:
+            ds = belt.position_at(d.t_exposure_ns + dt) - belt.position_at(d.t_exposure_ns)
+            out.append(Detection(d.t_exposure_ns + dt, d.label, d.confidence, 0, 0,
+                                 d.x_mm + c * ds, d.y_mm + s * ds, d.angle_deg, d.width_mm,
+                                 d.length_mm))
+        scratch.add_detections(out, belt, now)
+
+    results = {}
+    for name, fn in (
+        ("belt.update", upd),
+        ("belt.position_at", lambda: belt.position_at(now - 10_000_000)),
+        ("table.update", lambda: table.update(now, belt)),
+        ("table.add_detections(10 duplicates)", merge10),
+        ("policy.choose", lambda: pol.choose(now, robot, table, belt)),
+        ("policy.move_for(GRASP)", lambda: pol.move_for(plan, Stage.GRASP, now, belt)),
+        ("track_point", lambda: track_point(plan, now, belt)),
+    ):
+        best, med = _time(fn, number, repeat)
+        results[name] = {"best_us": round(best, 2), "median_us": round(med, 2)}
+    assert len(scratch) == n_targets, len(scratch)  # they merged, nothing new
+    per_scan = (results["belt.update"]["best_us"] + results["table.update"]["best_us"]
+                + results["track_point"]["best_us"])
+    return {"targets": n_targets, "calls": number, "repeats": repeat, "timings": results,
+            "per_scan_us": round(per_scan, 2),
+            "note": "per_scan = belt.update + table.update + track_point (every scan); "
+                    "choose runs when the robot is free"}
+
+
+def format_table(r: dict[str, Any]) -> str:
+    lines = [f"cell bench track: {r['targets']} targets, best/median of {r['repeats']} x "
+             f"{r['calls']} calls", f"{'call':<40}{'best µs':>10}{'median µs':>12}"]
+    for k, v in r["timings"].items():
+        lines.append(f"{k:<40}{v['best_us']:>10.2f}{v['median_us']:>12.2f}")
+    lines.append(f"{'every scan (update+expire+track)':<40}{r['per_scan_us']:>10.2f}")
+    return "\n".join(lines)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    r = run(args.targets, args.calls, args.repeat)
+    print(json.dumps(r) if args.json else format_table(r))
+    return 0

@@ -1,0 +1,10 @@
+import json
+
+from cell.track.bench import format_table, run
+
+
+def test_bench_runs_with_50_targets():
+    r = run(50, number=5, repeat=1)
+    assert r["targets"] == 50 and set(r["timings"]) >= {"policy.choose", "belt.update"}
+    assert "policy.choose" in format_table(r)
+    json.dumps(r)
