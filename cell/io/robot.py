@@ -14,10 +14,14 @@ latest fresh position of a robot standing still, so the check sees the real targ
 without such a position is refused.  The composition follows the reference server
 (``current * Transform3D(dx, dy, dz, dr, 0, 0)``: the xy step is turned by the current yaw).
 
-Queue rules: consecutive MA moves coalesce to the newest; HALT/POWER/CONTROLLER are never
+Queue rules: consecutive MA moves coalesce to the newest (a queued ``w1`` move is a waypoint
+and is kept); HALT/POWER/CONTROLLER are never
 dropped; HALT jumps the queue and discards the moves queued before it.  A HALT cannot
 interrupt a ``w1`` move already sent -- the reference server does not read while it waits;
-use ``w0`` moves (and the ``moving`` flag) when a halt must be prompt.
+use ``w0`` moves (and the ``moving`` flag) when a halt must be prompt, or construct the
+driver with ``wait_on_wire=False``: w1 moves then go out as w0, later moves are held back
+until the polls see the robot arrive (or stop), and only then is the move's ``seq``
+acknowledged -- the w1 sequencing without a silent connection, so polls and HALT go on.
 
 Health: OFFLINE (no connection), STALE (no position within ``stale_s``, except while a w1
 move is legitimately in flight), ERROR (an error/malformed reply within ``error_hold_s``),
@@ -114,6 +118,7 @@ class _State:
     last_error: str = ""
     last_error_ns: int = -(10**18)
     w1_deadline_ns: int = 0  # > 0 while a w1 move is in flight
+    awaiting: tuple[int, int] | None = None  # (seq, deadline_ns) of an emulated w1 move
     target: tuple[float, float, float, float] | None = None  # last accepted w0 target
     target_ack_ns: int = 0
     prev_pos: tuple[float, float, float] | None = None
@@ -127,7 +132,8 @@ class RobotDriver:
                  timeout_s: float = 0.5, clock: Callable[[], int] = time.monotonic_ns,
                  connect_timeout_s: float = 1.0, stale_s: float = 0.25, error_hold_s: float = 1.0,
                  backoff_min_s: float = 0.05, backoff_max_s: float = 2.0, info_period_s: float = 1.0,
-                 limits: MotionLimits = DEFAULT_LIMITS, max_queue: int = 64) -> None:
+                 limits: MotionLimits = DEFAULT_LIMITS, max_queue: int = 64,
+                 wait_on_wire: bool = True) -> None:
         if not (poll_hz > 0 and timeout_s > 0 and stale_s > 0):
             raise ValueError("poll_hz, timeout_s and stale_s must be positive")
         self.host, self.port = host, port
@@ -142,6 +148,7 @@ class RobotDriver:
         self.info_period_ns = int(info_period_s * _NS)
         self.limits = limits
         self.max_queue = max_queue
+        self.wait_on_wire = wait_on_wire
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -182,7 +189,7 @@ class RobotDriver:
                     self._st.coalesced += len(q) - len(kept)
                     q.clear()
                     q.extend(halts + [c] + others)
-                elif c.op is RobotOp.MOVE and q and q[-1].op is RobotOp.MOVE:
+                elif c.op is RobotOp.MOVE and q and q[-1].op is RobotOp.MOVE and not q[-1].wait:
                     q[-1] = c
                     self._st.coalesced += 1
                 else:
@@ -261,6 +268,7 @@ class RobotDriver:
                 with self._lock:
                     self._st.connected = False
                     self._st.w1_deadline_ns = 0
+                    self._st.awaiting = None
                     self._st.moving = False
                     self._busy = False
 
@@ -272,6 +280,9 @@ class RobotDriver:
             now = self.clock()
             with self._lock:
                 head = self._queue[0] if self._queue else None
+                if (head is not None and self._st.awaiting is not None
+                        and head.op in (RobotOp.MOVE, RobotOp.MOVE_REL)):
+                    head = None  # an emulated w1 move runs: later moves wait, HALT/POWER do not
             # polls interleave with commands so a stream of moves cannot starve the position
             # (only a HALT goes before a due poll) ...
             # and a slow robot cannot starve the commands: after a read, one command goes
@@ -289,7 +300,7 @@ class RobotDriver:
             read_last = False
             if head is not None:
                 with self._lock:
-                    cmd = self._queue.popleft() if self._queue else None
+                    cmd = self._queue.popleft() if self._queue and self._queue[0] is head else None
                     self._busy = cmd is not None
                 if cmd is not None:
                     try:
@@ -336,6 +347,16 @@ class RobotDriver:
                 if not pending:
                     s.target = None
             s.moving = s.w1_deadline_ns > 0 or changed or pending
+            late = None
+            if s.awaiting is not None:
+                seq, deadline = s.awaiting
+                if s.target is None and not s.moving:  # arrived, or stopped (halt / power off)
+                    s.awaiting = None
+                    s.acked_seq = max(s.acked_seq, seq)
+                elif mid > deadline:
+                    s.awaiting, s.target, late = None, None, seq
+        if late is not None:
+            self._fault(rp.FAULT_TIMEOUT, f"seq {late}: move not finished in time")
 
     def _read_info(self, conn: RobotConnection) -> None:
         reply, _, _ = self._request(conn, rp.READ_INFO, self.timeout_s)
@@ -353,7 +374,7 @@ class RobotDriver:
         with self._lock:
             s = self._st
             fresh = s.have_pos and self.clock() - s.t_ns <= self.stale_ns
-            still = not s.moving and s.w1_deadline_ns == 0
+            still = not s.moving and s.w1_deadline_ns == 0 and s.awaiting is None
             base = (s.x, s.y, s.z, s.r)
         if not (fresh and still):
             return None, "MI needs a fresh position of a robot standing still"
@@ -380,9 +401,10 @@ class RobotDriver:
                     self._st.refused += 1
                 self._fault(rp.FAULT_REFUSED, f"seq {cmd.seq} {cmd.op.value}: {why}", count=False)
                 return
+            emulate = cmd.wait and not self.wait_on_wire
             text = rp.format_move("MA", *target, f=cmd.speed_pct, a=cmd.accel_pct,
                                   d=cmd.decel_pct, s=cmd.scurve, straight=cmd.straight,
-                                  wait=cmd.wait)
+                                  wait=cmd.wait and not emulate)
             if cmd.wait:
                 with self._lock:
                     s = self._st
@@ -390,9 +412,13 @@ class RobotDriver:
                 lim = self.limits.scaled(cmd.speed_pct, cmd.accel_pct, cmd.decel_pct, cmd.scurve > 0)
                 est = move_time(start, target, lim) if start is not None else 5.0
                 timeout = self.timeout_s + 2.0 * est + 0.5
-                with self._lock:
-                    self._st.w1_deadline_ns = self.clock() + int(timeout * _NS)
-                    self._st.moving = True
+                if emulate:
+                    w1_deadline = self.clock() + int(timeout * _NS)
+                    timeout = self.timeout_s
+                else:
+                    with self._lock:
+                        self._st.w1_deadline_ns = self.clock() + int(timeout * _NS)
+                        self._st.moving = True
         else:
             text = rp.format_request(cmd)
         try:
@@ -403,13 +429,17 @@ class RobotDriver:
         with self._lock:
             s = self._st
             s.sent += 1
-            s.acked_seq = max(s.acked_seq, cmd.seq)
+            emulated = target is not None and cmd.wait and not self.wait_on_wire and reply.ok
+            if not emulated:  # an emulated w1 move is acknowledged when the polls see it done
+                s.acked_seq = max(s.acked_seq, cmd.seq)
             if cmd.op is RobotOp.HALT:
                 s.target = None  # still 'moving' while it brakes: the polls show it
-            elif target is not None and cmd.wait:
+            elif target is not None and cmd.wait and not emulated:
                 s.target, s.moving = None, False
             elif target is not None and reply.ok:
                 s.target, s.target_ack_ns, s.moving = target, t1, True
+                if emulated:
+                    s.awaiting = (cmd.seq, w1_deadline)
             if cmd.op is RobotOp.POWER and reply.ok:
                 s.powered = cmd.on
         if not reply.ok:

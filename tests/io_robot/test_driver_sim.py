@@ -209,3 +209,21 @@ def test_sim_garbage_knob_is_a_malformed_fault(sim):
     assert wait_until(lambda: d.snapshot().last_error.startswith("malformed_reply"))
     server.garbage = None
     assert wait_until(lambda: d.snapshot().health is Health.ERROR)  # held for error_hold_s
+
+
+def test_emulated_wait_keeps_polling_and_sequencing(sim):
+    model, server, driver = sim
+    d = driver(wait_on_wire=False)
+    d.submit((mv(1, 300, 0, -850, speed_pct=10, wait=True), mv(2, -300, 0, -850, speed_pct=10, wait=True)))
+    assert wait_until(lambda: d.snapshot().x > 30)
+    s = d.snapshot()
+    assert s.acked_seq == 0 and s.moving and s.health is Health.OK  # answered, not done yet
+    assert model.moves == 1  # the second move waits for the first to finish
+    assert wait_until(lambda: d.snapshot().acked_seq >= 1)
+    assert abs(model.pose()[0] - 300) < 1 or model.moves == 2
+    # HALT is not stuck behind a waiting move
+    assert wait_until(lambda: model.moves == 2 and d.snapshot().x < 250)
+    d.submit((RobotCommand(RobotOp.HALT, 3),))
+    assert wait_until(lambda: d.snapshot().acked_seq == 3)
+    assert wait_until(lambda: not model.moving)
+    assert model.pose()[0] > -290  # stopped short of the second target

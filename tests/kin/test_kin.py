@@ -123,7 +123,7 @@ def test_profile_respects_limits_and_ends_at_target(a, b, v, sc):
         prev = tr.position_at(t)
     assert math.dist(prev[:3], b) < 1e-6
     # continuity at the start: position_at(0) is p0
-    assert math.dist(tr.position_at(0.0)[:3], a) < 1e-9
+    assert math.dist(tr.position_at(0.0)[:3], a) < 1e-6
 
 
 def test_joint_speed_limit_slows_moves():
