@@ -861,3 +861,92 @@ class RuntimeHandler:
                                 "recipes": [r.category for r in recipes]}
         return {"valid": True, "problems": [], "recipes": [r.category for r in recipes],
                 "generation": generation, "message": "recipes valid; applied at the next pick boundary"}
+
+
+# ---------------------------------------------------------------- one call to wire it all
+
+REQUIRED_DEVICES = ("robot", "conveyor", "encoder", "gripper", "vacuum")
+
+
+def devices_connected(status: Mapping[str, Any], required: Sequence[str] = REQUIRED_DEVICES) -> bool:
+    """True when every required device that the status lists reports health ok."""
+    devices = status.get("devices")
+    if not isinstance(devices, Mapping):
+        return False
+    return all(isinstance(devices.get(n), Mapping) and devices[n].get("health") == "ok"
+               for n in required if n in devices)
+
+
+class Ops:
+    """The service side of a running cell: control API, recipe reload triggers and systemd.
+
+    ``attach_ops(runtime, cfg)`` before ``runtime.run()``, ``ops.close()`` after it returns.
+    A slack hook sends WATCHDOG=1 (every WATCHDOG_USEC/2) while ``runtime.healthy()``; a
+    stuck scan runs no slack hook, so the pings stop by themselves.  A small thread, off
+    the scan, polls ``runtime.status()`` every ``check_s`` (it costs ~0.3 ms) to send
+    READY=1 once the devices are connected and STATUS=<state> when it changes.
+    """
+
+    def __init__(self, runtime: Any, cfg: Any, *, handler: CellHandler | None = None,
+                 socket_path: Path | str | None = None, watch_recipes: bool = True,
+                 sighup: bool = True, check_s: float = 0.25,
+                 ready_when: Callable[[Mapping[str, Any]], bool] = devices_connected,
+                 tcp_port: int | None = None, token_file: Path | str | None = None,
+                 notifier: Any = None):
+        from cell.sdnotify import Notifier, WatchdogPinger
+
+        self.runtime = runtime
+        self.handler = handler if handler is not None else RuntimeHandler(runtime, cfg)
+        self.server = ApiServer(socket_path if socket_path is not None else cfg.paths.socket,
+                                self.handler, tcp_port=tcp_port, token_file=token_file,
+                                watch=cfg.paths.recipes if watch_recipes else None)
+        self.notifier = notifier if notifier is not None else Notifier()
+        self.pinger = WatchdogPinger(self.notifier)
+        self.ready = threading.Event()
+        self._ready_when = ready_when
+        self._check_s = check_s
+        self._sighup = sighup
+        self._halt = threading.Event()
+        self._thread = threading.Thread(target=self._watch_status, name="cell-ops", daemon=True)
+
+    def start(self) -> "Ops":
+        self.server.start()
+        if self._sighup and threading.current_thread() is threading.main_thread():
+            self.server.install_sighup()
+        self.runtime.add_slack_hook(self._slack)
+        self._thread.start()
+        return self
+
+    def _slack(self, _left_ns: int) -> None:
+        if self.ready.is_set():
+            self.pinger.poll(self.runtime.healthy())
+
+    def _watch_status(self) -> None:
+        while not self._halt.wait(self._check_s):
+            try:
+                st = self.runtime.status()
+            except Exception:  # keep trying; the log has the runtime's own errors
+                log.exception("ops: runtime.status() failed")
+                continue
+            fault = st.get("fault")
+            text = str(st.get("state", "?")) + (
+                f": {fault.get('reason')}" if isinstance(fault, Mapping) else "")
+            if not self.ready.is_set():
+                if self._ready_when(st):
+                    self.notifier.ready(text)
+                    self.ready.set()
+            else:
+                self.notifier.status(text)
+
+    def close(self, status: str = "stopped") -> None:
+        self._halt.set()
+        if self._thread.is_alive():
+            self._thread.join(5)
+        self.notifier.stopping(status)
+        self.server.stop()
+        self.notifier.close()
+
+
+def attach_ops(runtime: Any, cfg: Any, **kwargs: Any) -> Ops:
+    """Start the control API, reload triggers and systemd notifications for ``runtime``."""
+    return Ops(runtime, cfg, **kwargs).start()

@@ -27,6 +27,10 @@ class Notifier:
         env = os.environ if env is None else env
         self._addr = _address(env.get("NOTIFY_SOCKET", ""))
         self._sock: socket.socket | None = None
+        if self._addr is not None:
+            # made here, not lazily: the scan thread and a status thread both send
+            self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+            self._sock.setblocking(False)
         self._last_status = ""
         usec = env.get("WATCHDOG_USEC", "")
         pid = env.get("WATCHDOG_PID", "")
@@ -40,12 +44,9 @@ class Notifier:
 
     def send(self, *fields: str) -> bool:
         """Send one datagram of newline-separated fields; True if it was handed to the kernel."""
-        if self._addr is None:
+        if self._addr is None or self._sock is None:
             return False
         try:
-            if self._sock is None:
-                self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-                self._sock.setblocking(False)
             self._sock.sendto("\n".join(fields).encode("utf-8", "replace"), self._addr)
             return True
         except OSError:

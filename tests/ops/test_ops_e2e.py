@@ -116,3 +116,37 @@ def test_runtime_api_and_watchdog(short_tmp, monkeypatch):
         srv.stop()
         notifier.close()
         dg.close()
+
+
+def test_attach_ops_on_runtime(short_tmp, monkeypatch):
+    import signal
+
+    dg = Datagrams(str(short_tmp / "notify"))
+    monkeypatch.setenv("NOTIFY_SOCKET", str(short_tmp / "notify"))
+    monkeypatch.setenv("WATCHDOG_USEC", "100000")
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    cfg = load_config(REPO / "cell.yaml")
+    rt = CellRuntime(cfg, SimIOPlant(cfg), build_controller(cfg, None, synthetic=True))
+    old = signal.getsignal(signal.SIGHUP)
+    from cell.api import attach_ops
+
+    ops = attach_ops(rt, cfg, socket_path=short_tmp / "c.sock", check_s=0.05)
+    scan = threading.Thread(target=rt.run, kwargs={"install_signals": False}, daemon=True)
+    scan.start()
+    try:
+        wait_until(lambda: dg.snapshot().count("WATCHDOG=1") >= 2, what="watchdog pings")
+        assert dg.snapshot()[0] == "READY=1\nSTATUS=idle"
+        with ApiClient(short_tmp / "c.sock", timeout=20) as cl:
+            cl.call("start")
+        wait_until(lambda: "STATUS=run" in dg.snapshot(), what="STATUS=run")
+    finally:
+        rt.engine.request_stop()
+        scan.join(20)
+        ops.close()
+        signal.signal(signal.SIGHUP, old)
+        try:
+            wait_until(lambda: "STOPPING=1\nSTATUS=stopped" in dg.snapshot(), what="STOPPING")
+        finally:
+            dg.close()
+    assert dg.snapshot()[-1] == "STOPPING=1\nSTATUS=stopped"
+    assert not (short_tmp / "c.sock").exists()
