@@ -19,8 +19,11 @@ def all_ok(rig) -> bool:
     return all(d.snapshot().health == Health.OK for d in rig.devices.values())
 
 
-def test_encoder_counts_through_the_wrap(plant, rig) -> None:
-    plant.inject_encoder_jump(51200 - 400, reads=None)  # start just below the wrap
+@pytest.mark.parametrize("kind", ["tcp", "rtu"])
+def test_encoder_counts_through_the_wrap(plant, peers, rig_factory, kind) -> None:
+    plant.inject_encoder_jump(51200 - 400, reads=None)  # start just below the wrap (before
+    bus = tcp_bus(peers) if kind == "tcp" else rtu_bus(peers)  # the driver's first sample)
+    rig = rig_factory(reference_specs(bus))
     assert wait_until(lambda: all_ok(rig))
     start = rig["encoder"].snapshot()
     belt0 = plant.belt_mm
