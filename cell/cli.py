@@ -14,6 +14,7 @@ _AREAS = (
     "cell.runtime_cli",
     "cell.calib.cli",
     "cell.sim.cli",
+    "cell.sim.live_cli",
     "cell.vision.cli",
     "cell.ops_cli",
     "cell.stats_cli",

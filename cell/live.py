@@ -1,0 +1,136 @@
+"""The driver-backed plant: cell.yaml devices → real drivers → input image, and back.
+
+``DriverPlant`` is the :class:`cell.runtime.PlantIO` of a real cell (or of ``cell run --sim``,
+where the same drivers talk to ``cell sim`` on loopback).  Each driver runs its own bus loop;
+``read`` only copies their latest snapshots, ``write`` only hands them the latest outputs.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from cell.config import Config
+from cell.image import (GripperMode, GripperOut, Health, InputImage, OutputImage, RobotCommand, RobotOp,
+                        SafetyIn, VisionIn)
+from cell.io.devices import DeviceSpec, ModbusIO, build_modbus_devices
+from cell.io.modbus import BusSpec
+from cell.io.robot import RobotDriver
+from cell.kin.fromconfig import limits_from, workspace_from
+
+
+def bus_specs(cfg: Config, tcp_override: tuple[str, int] | None = None) -> dict[str, BusSpec]:
+    out = {}
+    for name, b in cfg.buses.items():
+        if tcp_override is not None:
+            out[name] = BusSpec(driver="modbus_tcp", host=tcp_override[0], port=tcp_override[1],
+                                timeout_s=min(b.timeout_ms, 200.0) / 1e3, retries=b.retries)
+        elif b.driver == "modbus_tcp":
+            out[name] = BusSpec(driver="modbus_tcp", host=b.host, port=b.port, timeout_s=b.timeout_ms / 1e3,
+                                retries=b.retries)
+        else:
+            out[name] = BusSpec(driver="modbus_rtu", serial_port=b.serial, baud=b.baud,
+                                timeout_s=b.timeout_ms / 1e3, retries=b.retries)
+    return out
+
+
+def device_specs(cfg: Config, buses: dict[str, BusSpec]) -> list[DeviceSpec]:
+    specs = []
+    gripper = next((d for d in cfg.devices.values() if d.kind == "gripper"), None)
+    for d in cfg.devices.values():
+        if d.driver != "modbus" or d.kind not in ("encoder", "conveyor", "gripper", "vacuum"):
+            continue
+        extra: dict[str, Any] = {}
+        if d.kind == "encoder":
+            extra["max_speed_mm_s"] = cfg.belt.max_speed_mm_s
+        if d.kind == "vacuum" and gripper is not None:
+            # the reference valve sits on the gripper; the vacuum sensor only reads pressure
+            extra.update(valve_unit=gripper.unit, valve_profile=gripper.profile)
+        specs.append(DeviceSpec(name=d.kind, kind=d.kind, bus=buses[d.bus], unit=d.unit, profile=d.profile,
+                                poll_s=0.0 if d.every <= 1 else d.every * 0.004, stale_s=d.stale_ms / 1e3, **extra))
+    return specs
+
+
+class DriverPlant:
+    def __init__(self, cfg: Config, *, modbus_tcp: tuple[str, int] | None = None,
+                 robot_addr: tuple[str, int] | None = None, vision: Any = None):
+        self.cfg = cfg
+        buses, devices = build_modbus_devices(device_specs(cfg, bus_specs(cfg, modbus_tcp)))
+        self.modbus = ModbusIO(buses, devices)
+        rdev = next(d for d in cfg.devices.values() if d.kind == "robot")
+        host, port = robot_addr or (rdev.host, rdev.port)
+        self.robot = RobotDriver(host, port, workspace_from(cfg.robot), poll_hz=rdev.poll_hz,
+                                 timeout_s=rdev.timeout_ms / 1e3, stale_s=rdev.stale_ms / 1e3,
+                                 limits=limits_from(cfg.robot))
+        self.vision = vision  # a VisionSupervisor (snapshot() / drain()), or None
+        self._halt_seq = 10 ** 9  # HALTs sent from outside the scan use their own sequence numbers
+        self.modbus.start()
+        self.robot.start()
+        if self.vision is not None:
+            self.vision.start()
+
+    def read(self) -> InputImage:
+        now = time.monotonic_ns()
+        d = self.modbus.devices
+        vis = self.vision.snapshot() if self.vision is not None else VisionIn(True, 0, 0, 0, now, Health.OK)
+        dets = self.vision.drain() if self.vision is not None else ()
+        return InputImage(encoder=d["encoder"].snapshot(now), conveyor=d["conveyor"].snapshot(now),
+                          gripper=d["gripper"].snapshot(now), vacuum=d["vacuum"].snapshot(now),
+                          robot=self.robot.snapshot(), safety=SafetyIn(False, True, now, Health.OK),
+                          vision=vis, detections=dets)
+
+    def write(self, out: OutputImage) -> None:
+        d = self.modbus.devices
+        d["conveyor"].apply(out.conveyor)
+        d["gripper"].apply(out.gripper)
+        d["vacuum"].apply(out.valve_on)
+        if out.robot:
+            self.robot.submit(out.robot)
+
+    def safe(self) -> None:
+        """Robot halt, valve off, gripper open, belt per configuration — directly, from any thread."""
+        self._halt_seq += 1
+        self.robot.submit((RobotCommand(RobotOp.HALT, self._halt_seq),))
+        d = self.modbus.devices
+        d["vacuum"].apply(False)
+        d["gripper"].apply(GripperOut(GripperMode.OPEN, self.cfg.tools.max_opening_mm, 0.0))
+        if self.cfg.belt.on_stop == "stop":
+            from cell.image import ConveyorOut
+            d["conveyor"].apply(ConveyorOut())
+
+    def connected(self) -> bool:
+        inp = self.read()
+        return all(getattr(inp, n).health is Health.OK for n in ("encoder", "conveyor", "gripper", "vacuum", "robot"))
+
+    def close(self) -> None:
+        deadline = time.monotonic() + 0.3  # let the safe writes reach the devices
+        while time.monotonic() < deadline and self.robot.pending():
+            time.sleep(0.01)
+        time.sleep(0.05)
+        if self.vision is not None:
+            self.vision.stop()
+        self.robot.stop()
+        self.modbus.stop()
+
+
+def _runtime(cfg: Config, plant: DriverPlant, record: Path | None, synthetic: bool = False):  # noqa: ANN202
+    from cell.runtime import CellRuntime
+    from cell.runtime_cli import build_controller
+    from cell.calibration_store import load_calibration_or_none
+
+    calib = None if synthetic else load_calibration_or_none(cfg)
+    ctl = build_controller(cfg, calib, synthetic=synthetic)
+    return CellRuntime(cfg, plant, ctl, record=record,
+                       header={"config": cfg, "calibration": calib, "synthetic": synthetic})
+
+
+def build_hardware(cfg: Config, args: argparse.Namespace, record: Path | None):  # noqa: ANN201
+    return _runtime(cfg, DriverPlant(cfg), record)
+
+
+def build_live(cfg: Config, args: argparse.Namespace, record: Path | None):  # noqa: ANN201
+    s = cfg.sim
+    plant = DriverPlant(cfg, modbus_tcp=(s.host, s.modbus_port), robot_addr=(s.host, s.robot_port))
+    return _runtime(cfg, plant, record)
