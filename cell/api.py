@@ -815,12 +815,27 @@ class RuntimeHandler:
         self._stats = stats
         self._reload_lock = threading.Lock()
         self.last_reload: dict[str, Any] | None = None
+        self.last_refusal: dict[str, Any] | None = None
+        self._refusals = 0
+
+    def on_event(self, ev: Any) -> None:
+        """Event-sink handler: remembers the last ``*.refused`` event (a jog outside the
+        workspace, a touch out of order ...) so `cell jog` and `cell status` can show it."""
+        name = getattr(ev, "name", "")
+        if name.endswith(".refused"):
+            self._refusals += 1
+            fields = ev.as_dict() if hasattr(ev, "as_dict") else {}
+            self.last_refusal = {"seq": self._refusals, "what": name.rsplit(".", 1)[0],
+                                 "reason": str(fields.get("reason", ""))}
 
     def status(self) -> dict[str, Any]:
         st = self.runtime.status()
+        extra = {}
         if self.last_reload is not None:
-            st = {**st, "recipes_reload": self.last_reload}
-        return st
+            extra["recipes_reload"] = self.last_reload
+        if self.last_refusal is not None:
+            extra["last_refusal"] = self.last_refusal
+        return {**st, **extra} if extra else st
 
     def stats(self) -> dict[str, Any]:
         if self._stats is None:
@@ -828,8 +843,12 @@ class RuntimeHandler:
         return self._stats()
 
     def submit(self, cmd: Command) -> dict[str, Any]:
-        if cmd.kind in (CommandKind.JOG, CommandKind.HOME) and self.runtime.status().get("state") == "run":
-            raise ApiError("jog refused: the cell is running; stop it first with `cell stop`")
+        if cmd.kind in (CommandKind.JOG, CommandKind.HOME):
+            state = self.runtime.status().get("state")
+            if state == "run":
+                raise ApiError("jog refused: the cell is running; stop it first with `cell stop`")
+            if state == "fault":  # the controller refuses it too; say so at once
+                raise ApiError("jog refused: the cell is in fault; fix the cause and `cell reset`")
         seq = self.runtime.submit(cmd.kind, cmd.arg)
         return {"accepted": True, "seq": seq, "message": f"{cmd.kind.value}: queued"}
 
@@ -914,6 +933,10 @@ class Ops:
         if self._sighup and threading.current_thread() is threading.main_thread():
             self.server.install_sighup()
         self.runtime.add_slack_hook(self._slack)
+        sink = getattr(self.runtime, "sink", None)
+        on_event = getattr(self.handler, "on_event", None)
+        if sink is not None and on_event is not None and isinstance(getattr(sink, "handlers", None), list):
+            sink.handlers.append(on_event)  # refusals from step reach `cell jog`
         self._thread.start()
         return self
 

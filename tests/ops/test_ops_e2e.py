@@ -137,6 +137,10 @@ def test_attach_ops_on_runtime(short_tmp, monkeypatch):
         wait_until(lambda: dg.snapshot().count("WATCHDOG=1") >= 2, what="watchdog pings")
         assert dg.snapshot()[0] == "READY=1\nSTATUS=idle"
         with ApiClient(short_tmp / "c.sock", timeout=20) as cl:
+            cl.call("calibrate", action="touch", n=1)  # out of order: step refuses it
+            wait_until(lambda: "not calibrating" in
+                       cl.call("status").get("last_refusal", {}).get("reason", ""),
+                       what="the refusal from step in the status")
             cl.call("start")
         wait_until(lambda: "STATUS=run" in dg.snapshot(), what="STATUS=run")
     finally:
