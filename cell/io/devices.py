@@ -15,13 +15,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import Iterable, Mapping
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
 
 from cell.image import (ConveyorIn, ConveyorOut, EncoderIn, GripperIn, GripperMode, GripperOut,
                         Health, VacuumIn)
+from cell.confdsl import Section
 from cell.io.bus import Bus, Poll
-from cell.io.modbus import BusSpec, ModbusLink, Reply, ReplyKind
-from cell.io.profile import Profile, load_profile, plan_reads
+from cell.io.modbus import DRIVERS, BusSpec, ModbusLink, Reply, ReplyKind
+from cell.io.profile import KINDS, Profile, load_profile, plan_reads, profile_path, read_profile
 
 
 @dataclass(frozen=True)
@@ -424,6 +426,64 @@ class Vacuum(ModbusDevice):
                         t_ns=t, health=health, error=err)
 
 
+# -- configuration -----------------------------------------------------------------------
+
+def device_spec_from_section(name: str, sec: Section, profile_dirs: Sequence[Path] = ()) -> DeviceSpec | None:
+    """Read one Modbus device of cell.yaml (a confdsl Section) into a :class:`DeviceSpec`.
+
+    Options: ``driver`` (modbus_tcp | modbus_rtu), ``host``/``port`` or ``serial_port``/``baud``/
+    ``parity``/``stopbits``, ``unit``, ``profile``, ``kind`` (default: the profile's kind),
+    ``poll_ms`` (0 = every bus turn), ``stale_ms``, ``timeout_ms``, ``retries``, ``min_turn_ms``,
+    and per kind ``max_speed_mm_s`` (encoder) or ``valve_unit``/``valve_profile`` (vacuum).
+    The profile is loaded and validated into the same problem list.  Calls ``sec.finish()``;
+    returns None if something was wrong (the problems say what).
+    """
+    before = len(sec.problems.items)
+    driver = sec.getchoice("driver", DRIVERS)
+    host, port, serial_port, baud, parity, stopbits = "127.0.0.1", 502, "", 38400, "N", 1
+    if driver == "modbus_tcp":
+        host = sec.getstr("host", "127.0.0.1")
+        port = sec.getint("port", 502, minval=0, maxval=65535)
+    else:
+        serial_port = sec.getstr("serial_port")
+        baud = sec.getint("baud", 38400, minval=300, maxval=4_000_000)
+        parity = sec.getchoice("parity", ("N", "E", "O"), "N")
+        stopbits = sec.getint("stopbits", 1, minval=1, maxval=2)
+    unit = sec.getint("unit", minval=0, maxval=247)
+    prof_name = sec.getstr("profile")
+    profile = None
+    if prof_name:
+        profile = read_profile(profile_path(prof_name, profile_dirs), sec.problems)
+        if profile is None and not any("profile" in p.option or p.file != sec.file
+                                       for p in sec.problems.items[before:]):
+            sec.error("profile", f"profile {prof_name!r} is not valid")
+    kind = sec.getchoice("kind", KINDS, profile.kind if profile else KINDS[0])
+    if profile is not None and profile.kind != kind:
+        sec.error("kind", f"profile {prof_name} is for a {profile.kind}, not a {kind}")
+    poll_ms = sec.getfloat("poll_ms", 0.0 if kind == "encoder" else 50.0, minval=0, maxval=60_000, unit="ms")
+    stale_ms = sec.getfloat("stale_ms", 200.0, above=0, maxval=60_000, unit="ms")
+    timeout_ms = sec.getfloat("timeout_ms", 100.0, above=0, maxval=10_000, unit="ms")
+    retries = sec.getint("retries", 0, minval=0, maxval=10)
+    min_turn_ms = sec.getfloat("min_turn_ms", 2.0, minval=0, maxval=1000, unit="ms")
+    extra: dict[str, object] = {}
+    if kind == "encoder":
+        extra["max_speed_mm_s"] = sec.getfloat("max_speed_mm_s", 600.0, above=0, unit="mm/s")
+    if kind == "vacuum":
+        extra["valve_unit"] = sec.getint("valve_unit", 0, minval=0, maxval=247)
+        extra["valve_profile"] = sec.getstr("valve_profile", "gripper-ref" if extra["valve_unit"] else "",
+                                            nonempty=False)
+    if poll_ms and stale_ms <= poll_ms:
+        sec.error("stale_ms", f"must be longer than poll_ms ({poll_ms:g} ms), got {stale_ms:g}")
+    sec.finish()
+    if len(sec.problems.items) > before:
+        return None
+    bus = BusSpec(driver=driver, host=host, port=port, serial_port=serial_port, baud=baud, parity=parity,
+                  stopbits=stopbits, timeout_s=timeout_ms / 1000, retries=retries,
+                  min_turn_s=min_turn_ms / 1000)
+    return DeviceSpec(name=name, kind=kind, bus=bus, unit=unit, profile=profile.source if profile else prof_name,
+                      poll_s=poll_ms / 1000, stale_s=stale_ms / 1000, **extra)  # type: ignore[arg-type]
+
+
 # -- factory ---------------------------------------------------------------------------
 
 DEVICE_CLASSES: Mapping[str, type[ModbusDevice]] = {
@@ -432,38 +492,56 @@ DEVICE_CLASSES: Mapping[str, type[ModbusDevice]] = {
 
 @dataclass
 class ModbusIO:
+    """All Modbus buses and devices of a cell: ``ModbusIO.build(specs).start()``."""
+
     buses: list[Bus] = field(default_factory=list)
     devices: dict[str, ModbusDevice] = field(default_factory=dict)
 
-    def start(self) -> None:
+    @classmethod
+    def build(cls, specs: Iterable[DeviceSpec]) -> "ModbusIO":
+        buses, devices = build_modbus_devices(specs)
+        return cls(buses, devices)
+
+    def start(self) -> "ModbusIO":
         for b in self.buses:
             b.start()
+        return self
 
     def stop(self) -> None:
         for b in self.buses:
             b.stop()
 
 
-def build_modbus_devices(spec: Iterable[DeviceSpec]) -> tuple[list[Bus], dict[str, ModbusDevice]]:
-    """Devices with equal BusSpecs share one bus (one thread, one connection).
+def bus_key(b: BusSpec) -> tuple[str, str, int]:
+    """Devices with the same connection (TCP host:port, or serial port) share one bus."""
+    return (b.driver, b.host, b.port) if b.driver == "modbus_tcp" else (b.driver, b.serial_port, 0)
 
-    Poll order on a bus is the spec order with encoders first, so the encoder is read at
-    the start of every turn.  Buses are returned not started: call ``bus.start()``.
+
+def build_modbus_devices(spec: Iterable[DeviceSpec]) -> tuple[list[Bus], dict[str, ModbusDevice]]:
+    """Build devices; those on the same connection share one bus (one thread, one link).
+
+    The bus takes its timing from the first device's BusSpec; devices on one serial port must
+    agree on its line settings.  Poll order on a bus is the spec order with encoders first,
+    so the encoder is read at the start of every turn.  Buses are returned not started.
     """
     specs = sorted(spec, key=lambda s: 0 if s.kind == "encoder" else 1)
-    buses: dict[BusSpec, Bus] = {}
+    buses: dict[tuple[str, str, int], Bus] = {}
     devices: dict[str, ModbusDevice] = {}
     for s in specs:
         if s.kind not in DEVICE_CLASSES:
             raise ValueError(f"device {s.name}: unknown kind {s.kind!r}")
         if s.name in devices:
             raise ValueError(f"device name {s.name!r} used twice")
-        bus = buses.get(s.bus)
+        key = bus_key(s.bus)
+        bus = buses.get(key)
         if bus is None:
-            bus = buses[s.bus] = Bus(s.bus)
+            bus = buses[key] = Bus(s.bus)
+        elif s.bus.driver == "modbus_rtu" and (s.bus.baud, s.bus.parity, s.bus.stopbits, s.bus.bytesize) != \
+                (bus.spec.baud, bus.spec.parity, bus.spec.stopbits, bus.spec.bytesize):
+            raise ValueError(f"device {s.name}: {s.bus.serial_port} is already used with other line settings")
         devices[s.name] = DEVICE_CLASSES[s.kind](s, bus)
     return list(buses.values()), devices
 
 
 __all__ = ["Conveyor", "DeviceSpec", "Encoder", "Gripper", "ModbusDevice", "ModbusIO", "Vacuum",
-           "build_modbus_devices"]
+           "build_modbus_devices", "device_spec_from_section"]

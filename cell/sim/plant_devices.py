@@ -15,6 +15,9 @@ import math
 import threading
 from dataclasses import asdict, dataclass
 
+from cell.image import (ConveyorIn, ConveyorOut, EncoderIn, GripperIn, GripperMode, GripperOut,
+                        Health, VacuumIn)
+
 
 @dataclass(frozen=True)
 class PlantParams:
@@ -270,6 +273,55 @@ class Plant:
                     s.gripper_force_n = float(value)
                     return True
         return False
+
+
+    # -- lockstep shortcut (no bus) ----------------------------------------------------------
+    def sense(self, t_ns: int) -> tuple[EncoderIn, ConveyorIn, GripperIn, VacuumIn]:
+        """Advance to ``t_ns`` and return what the drivers would report, without Modbus.
+
+        For the deterministic lockstep mode: the encoder count is the device's quantised count
+        already unwrapped (the drivers' unwrap is exercised by the live mode and the tests).
+        """
+        self.advance(t_ns)
+        with self._lock:
+            s, p = self._s, self.params
+            count = math.floor(s.belt_mm * p.counts_per_mm) + s.encoder_offset
+            if s.encoder_jump_reads > 0:
+                count += s.encoder_jump
+                s.encoder_jump_reads -= 1
+            running = s.drive_fault == 0 and s.drive_cmd != "stop"
+            conv_h = Health.ERROR if s.drive_fault else Health.OK
+            grip_h = Health.ERROR if s.gripper_fault else Health.OK
+            vac = s.vacuum_kpa if s.vacuum_override_kpa is None else s.vacuum_override_kpa
+            return (
+                EncoderIn(count=float(count), t_ns=t_ns, health=Health.OK),
+                ConveyorIn(running=running, forward=s.drive_cmd != "run_reverse",
+                           freq_pct=round(abs(s.belt_speed_mm_s) / p.max_belt_speed_mm_s * 100.0, 2),
+                           fault_code=s.drive_fault, t_ns=t_ns, health=conv_h,
+                           error=f"drive fault {s.drive_fault}" if s.drive_fault else ""),
+                GripperIn(position_mm=round(s.gripper_mm, 1), moving=s.gripper_moving,
+                          holding=s.gripper_holding, t_ns=t_ns, health=grip_h,
+                          error=f"gripper fault {s.gripper_fault}" if s.gripper_fault else ""),
+                VacuumIn(valve_on=s.valve_on, pressure_kpa=round(vac, 1), t_ns=t_ns, health=Health.OK),
+            )
+
+    def actuate(self, conveyor: ConveyorOut, gripper: GripperOut, valve_on: bool) -> None:
+        """Apply the scan's outputs directly (lockstep), with the same semantics as the registers."""
+        if conveyor.run:
+            self.write("conveyor", "setpoint", min(max(conveyor.speed_pct, 0.0), 100.0))
+            self.write("conveyor", "command", "run_forward" if conveyor.forward else "run_reverse")
+        else:
+            self.write("conveyor", "command", "stop")
+        st = self.state()
+        if gripper.mode == GripperMode.OPEN and (st.gripper_mode != "move" or
+                                                 abs(st.gripper_target_mm - gripper.width_mm) > 1e-9):
+            self.write("gripper", "target", min(max(gripper.width_mm, 0.0), self.params.gripper_max_mm))
+            self.write("gripper", "command", "move")
+        elif gripper.mode == GripperMode.CLOSE and st.gripper_mode != "push":
+            self.write("gripper", "force", gripper.force_n)
+            self.write("gripper", "push_limit", 0.0)
+            self.write("gripper", "command", "push")
+        self.write("gripper", "valve", "on" if valve_on else "off")
 
 
 __all__ = ["Plant", "PlantParams", "PlantState"]

@@ -80,3 +80,26 @@ def test_plan_reads_never_bridges_gaps() -> None:
 def test_register_round_trip_32bit_signed(raw: int, order: str) -> None:
     r = Register("x", 0, width=32, word_order=order, signed=True)
     assert r.decode_raw(r.encode_raw(raw)) == raw
+
+
+def test_device_specs_from_cell_yaml_section() -> None:
+    from cell.confdsl import Problems, open_file
+    from cell.io.devices import build_modbus_devices, device_spec_from_section
+    text = ("devices:\n"
+            "  encoder: {driver: modbus_rtu, serial_port: /dev/null, unit: 10, profile: encoder-ref}\n"
+            "  conveyor: {driver: modbus_rtu, serial_port: /dev/null, unit: 6, profile: vfd-ref, poll_ms: 100}\n"
+            "  gripper: {driver: modbus_tcp, port: 5020, unit: 2, profile: gripper-ref, kind: conveyor, pol_ms: 3}\n"
+            "  vacuum: {driver: modbus_tcp, port: 5020, unit: 3, profile: vacuum-ref, valve_unit: 2, stale_ms: 20}\n"
+            "  other: {driver: modbus_tcp, unit: 3, profile: no-such-profile}\n")
+    pr = Problems()
+    top = open_file("cell.yaml", pr, text)
+    specs = {n: device_spec_from_section(n, s) for n, s in top.getsections("devices")}
+    assert specs["encoder"] is not None and specs["encoder"].bus.driver == "modbus_rtu"
+    assert specs["conveyor"] is not None and specs["conveyor"].poll_s == 0.1
+    assert specs["gripper"] is None and specs["vacuum"] is None and specs["other"] is None
+    msg = "\n".join(map(str, pr.items))
+    assert "cell.yaml:4:" in msg and "is for a gripper, not a conveyor" in msg and "pol_ms: unknown option" in msg
+    assert "stale_ms: must be longer than poll_ms" in msg
+    assert "no-such-profile.yaml" in msg and "cannot read" in msg
+    buses, devices = build_modbus_devices([specs["encoder"], specs["conveyor"]])
+    assert len(buses) == 1 and set(devices) == {"encoder", "conveyor"}  # one RS485 line
