@@ -92,11 +92,11 @@ class Camera:
         self._last_delivery = 0
         self.enabled = True
 
-    def expose(self, t_ns: int) -> None:
+    def expose(self, t_ns: int, travel: float | None = None) -> None:
         self.next_exposure_ns = t_ns + self.period_ns
         if not self.enabled:
             return
-        img = self.renderer.render(self.world, t_ns)
+        img = self.renderer.render(self.world, t_ns, travel)
         jitter = abs(self.rng.normal(0.0, self.spec.jitter_ms)) if self.spec.jitter_ms > 0 else 0.0
         t_del = max(t_ns + int((self.spec.latency_ms + jitter) * 1e6), self._last_delivery)
         self._last_delivery = t_del

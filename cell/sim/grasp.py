@@ -45,16 +45,18 @@ if TYPE_CHECKING:
 class ToolCommand:
     """What the gripper/valve peers were last told (the Modbus peers' state)."""
 
-    gripper_mode: str = "move"  # move (to target_mm) | push (close with force_n)
+    gripper_mode: str = "move"  # stop (hold still) | move (to target_mm) | push (close with force_n)
     gripper_target_mm: float = 130.0
     gripper_force_n: float = 10.0
+    gripper_push_limit_mm: float = 0.0  # a push closes at most to this opening
     valve_on: bool = False
 
 
 class ToolPose(Protocol):
-    """The true flange pose in the robot frame (x, y, z mm, r degrees) — the robot model."""
+    """The true flange pose in the robot frame (x, y, z mm, r degrees) at world time ``t_ns``
+    (the robot model, advanced to that time)."""
 
-    def tcp(self) -> tuple[float, float, float, float]: ...
+    def tcp(self, t_ns: int) -> tuple[float, float, float, float]: ...
 
 
 @dataclass(frozen=True)
@@ -181,7 +183,12 @@ class ToolPhysics:
         g = world.to_world_tool(self.gripper_point(tcp))  # fingertips in the world (belt) frame
         # --- fingers -------------------------------------------------------------------
         push = cmd.gripper_mode == "push"
-        target = sp.closed_mm if push else min(max(cmd.gripper_target_mm, sp.closed_mm), sp.max_opening_mm)
+        if push:
+            target = max(sp.closed_mm, cmd.gripper_push_limit_mm)
+        elif cmd.gripper_mode == "stop":
+            target = self.opening
+        else:
+            target = min(max(cmd.gripper_target_mm, sp.closed_mm), sp.max_opening_mm)
         closing = push or target < self.opening - 1e-6
         if self.held is not None and self.held_by == "gripper":
             if not closing and target > self.grip_width + sp.clearance_mm:

@@ -189,9 +189,10 @@ class Renderer:
         return self._board_sprite
 
     # -- frame -------------------------------------------------------------------------------
-    def render(self, world: "World", t_ns: int) -> np.ndarray:
+    def render(self, world: "World", t_ns: int, travel: float | None = None) -> np.ndarray:
+        """One frame of ``world`` with the belt at ``travel`` (default: where it is now)."""
         s = self.s
-        self._travel = travel = world.travel
+        self._travel = travel = world.travel if travel is None else travel
         c0 = int(math.floor((self.xmin - travel) / s)) - 1
         tex = self._belt(c0)
         if world.board is not None and world.board.on_belt:

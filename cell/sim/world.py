@@ -30,7 +30,10 @@ NS = 1_000_000_000
 
 
 class BeltDrive(Protocol):
-    """The true belt surface speed the conveyor drive produces (mm/s, negative = reverse)."""
+    """The true belt surface speed the conveyor drive produces (mm/s, negative = reverse).
+
+    A drive that integrates its own travel (``advance(t_ns)`` and ``belt_mm``, like the plant's
+    belt in :mod:`cell.sim.plant_devices`) is followed exactly instead of integrated here."""
 
     @property
     def speed_mm_s(self) -> float: ...
@@ -84,12 +87,16 @@ class World:
         self.t_ns = t0_ns
         self.belt: BeltDrive = belt or ConstantBelt(scenario.belt_speed_mm_s)
         self.travel = 0.0  # true belt travel since start, mm
+        # a drive model with its own travel (the plant's belt) is followed exactly
+        self._belt_mm = getattr(self.belt, "belt_mm", None) if hasattr(self.belt, "advance") else None
+        self._belt_mm0 = self._belt_mm or 0.0
         self.objects: list[WasteObject] = []  # on the belt or held
         self.truth = Truth()
         self.tool = ToolPhysics(tool_spec or ToolSpec(), self.rng_tool, scenario.cup_leak,
                                 scenario.wrong_tool_success)
         self.tool_cmd = ToolCommand()
         self.tool_pose: ToolPose | None = None
+        self.sensor_sink = None  # called with the ToolPhysics after every tool step (plant feedback)
         self._tcp: tuple[float, float, float, float] | None = None
         self.board: Board | None = None
         self._spawn_enabled = spawn
@@ -120,27 +127,37 @@ class World:
                 limit = min(limit, self.t_ns + int(self.max_substep_s * NS))
             else:
                 limit = min(limit, self.t_ns + NS // 20)  # spawn/exit checks at 20 Hz at least
-            if self.camera is not None:
-                limit = min(limit, max(self.camera.next_exposure_ns, self.t_ns + 1))
             dt = (limit - self.t_ns) / NS
-            self.travel += self.belt.speed_mm_s * dt
+            t_prev, travel_prev = self.t_ns, self.travel
+            if self._belt_mm is not None:
+                self.belt.advance(limit)  # the drive integrates its own ramps: take its travel
+                self.travel = self.belt.belt_mm - self._belt_mm0
+            else:
+                self.travel += self.belt.speed_mm_s * dt
             self.t_ns = limit
             if self.tool_pose is not None:
-                self._tcp = tuple(self.tool_pose.tcp())
-                self.tool.step(self, self.t_ns, dt, self._tcp, self.tool_cmd)
+                self._tcp = tuple(self.tool_pose.tcp(self.t_ns))
+                cmd = self.tool_cmd.snapshot() if hasattr(self.tool_cmd, "snapshot") else self.tool_cmd
+                self.tool.step(self, self.t_ns, dt, self._tcp, cmd)
+                if self.sensor_sink is not None:
+                    self.sensor_sink(self.tool)
             self._belt_events()
-            if self.camera is not None and self.t_ns >= self.camera.next_exposure_ns:
-                self.camera.expose(self.t_ns)
+            # exposures inside this step see the belt where it was then (the step schedule does
+            # not depend on the camera, so rendering never changes the truth)
+            while self.camera is not None and self.camera.next_exposure_ns <= self.t_ns:
+                te = self.camera.next_exposure_ns
+                f = (te - t_prev) / max(self.t_ns - t_prev, 1)
+                self.camera.expose(te, travel_prev + f * (self.travel - travel_prev))
         if self.camera is not None:
             self.camera.deliver(self.t_ns, self.frames)
 
     def _tool_near_objects(self) -> bool:
         """Fine steps only matter when the tool is low over the belt."""
-        tcp = self.tool_pose.tcp() if self.tool_pose is not None else None
+        tcp = self._tcp
         if tcp is None:
-            return False
+            return self.tool_pose is not None
         z_w = self.to_world_tool((tcp[0], tcp[1], tcp[2], tcp[3]))[2]
-        return z_w < 350.0
+        return z_w < 150.0  # below this the fingers or the cup can touch the tallest objects
 
     def _belt_events(self) -> None:
         g = self.geometry
