@@ -118,7 +118,10 @@ def format_status(s: Mapping[str, Any]) -> str:
     """The human summary of a status reply (tolerant: prints what it does not know)."""
     lines = [f"state: {s.get('state', '?')}    {_fault_text(s.get('fault'))}"]
     if isinstance(s.get("scan"), Mapping) and s["scan"]:
-        lines.append(f"scan: {_fmt_items(s['scan'])}")
+        scan = s["scan"]
+        nested = [k for k, v in scan.items() if isinstance(v, Mapping)]
+        lines.append(f"scan: {_fmt_items(scan, skip=nested)}")
+        lines += [f"  {k}: {_fmt_items(scan[k])}" for k in nested]
     devices = s.get("devices")
     if isinstance(devices, Mapping) and devices:
         lines.append("devices:")

@@ -154,3 +154,56 @@ def test_attach_ops_on_runtime(short_tmp, monkeypatch):
             dg.close()
     assert dg.snapshot()[-1] == "STOPPING=1\nSTATUS=stopped"
     assert not (short_tmp / "c.sock").exists()
+
+
+SERVICE = """
+import sys
+from cell.api import attach_ops
+from cell.config import load_config
+from cell.runtime import CellRuntime
+from cell.runtime_cli import SimIOPlant, build_controller
+cfg = load_config(sys.argv[1])
+rt = CellRuntime(cfg, SimIOPlant(cfg), build_controller(cfg, None, synthetic=True))
+ops = attach_ops(rt, cfg, socket_path=sys.argv[2], check_s=0.05)
+try:
+    rt.run()
+finally:
+    ops.close("stopped")
+"""
+
+
+def test_service_process_sigterm_mid_pick(short_tmp):
+    """A separate process as systemd runs it: READY, `start`, SIGTERM during a pick →
+    STOPPING=1, clean exit, socket removed."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    dg = Datagrams(str(short_tmp / "notify"))
+    sock = short_tmp / "c.sock"
+    env = dict(os.environ, NOTIFY_SOCKET=str(short_tmp / "notify"), WATCHDOG_USEC="200000",
+               PYTHONPATH=str(REPO))
+    env.pop("WATCHDOG_PID", None)
+    log = open(short_tmp / "log", "w")  # a file, not a pipe: a full pipe would block the cell
+    proc = subprocess.Popen([sys.executable, "-c", SERVICE, str(REPO / "cell.yaml"), str(sock)],
+                            env=env, cwd=short_tmp, stdout=log, stderr=log)
+    try:
+        wait_until(lambda: any(m.startswith("READY=1") for m in dg.snapshot()), timeout=60,
+                   what="READY=1")
+        with ApiClient(sock, timeout=20) as cl:
+            cl.call("start")
+            wait_until(lambda: cl.call("status").get("pick") not in (None, "idle"), timeout=60,
+                       what="a pick in progress")
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(60)
+        assert rc == 0, (short_tmp / "log").read_text()
+        wait_until(lambda: "STOPPING=1\nSTATUS=stopped" in dg.snapshot(), what="STOPPING=1")
+        assert "WATCHDOG=1" in dg.snapshot()
+        assert not sock.exists()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+        log.close()
+        dg.close()
