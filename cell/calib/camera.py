@@ -207,7 +207,8 @@ def _coverage(all_corners: list[np.ndarray], size: tuple[int, int], cells: tuple
                 p = ((i + 0.5) * w / cells[0], (j + 0.5) * h / cells[1])
                 if cv2.pointPolygonTest(hull, p, False) >= 0:
                     hit[j, i] = True
-    corners_hit = hit[0, 0] and hit[0, -1] and hit[-1, 0] and hit[-1, -1]
+    # each image corner region (2 x 2 cells) must be reached
+    corners_hit = all(hit[r, c].any() for r in (slice(0, 2), slice(-2, None)) for c in (slice(0, 2), slice(-2, None)))
     return float(hit.mean()), bool(corners_hit)
 
 

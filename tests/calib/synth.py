@@ -8,7 +8,7 @@ from cell.calib.board import BoardSpec, render_board, page_origin_mm
 
 SIZE = (800, 600)
 K = np.array([[700.0, 0.0, 405.0], [0.0, 700.0, 296.0], [0.0, 0.0, 1.0]])
-DIST = np.array([-0.28, 0.10, 0.0008, -0.0005, -0.015])
+DIST = np.array([-0.22, 0.08, 0.0008, -0.0005, -0.015])
 PX_PER_MM = 6.0
 
 
@@ -55,11 +55,12 @@ def render(R: np.ndarray, t: np.ndarray, rays: np.ndarray, size: tuple[int, int]
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def poses(n: int = 12) -> list[tuple[np.ndarray, np.ndarray]]:
+def poses(n: int = 16) -> list[tuple[np.ndarray, np.ndarray]]:
     """Board poses spread over the field of view, tilted, about 0.6 m away."""
     rng = np.random.default_rng(7)
     out = []
-    grid = [(-1, -1), (1, -1), (-1, 1), (1, 1), (0, 0), (-1, 0), (1, 0), (0, -1), (0, 1), (0.5, 0.5), (-0.5, 0.5), (0, 0)]
+    grid = [(-1, -1), (1, -1), (-1, 1), (1, 1), (0, 0), (-1, 0), (1, 0), (0, -1), (0, 1), (0.5, 0.5), (-0.5, 0.5),
+            (-1.12, -1.18), (1.12, -1.18), (-1.12, 1.18), (1.12, 1.18), (0, 0)]
     for k in range(n):
         gx, gy = grid[k % len(grid)]
         rx, ry, rz = rng.uniform(-18, 18), rng.uniform(-18, 18), rng.uniform(-15, 15)
