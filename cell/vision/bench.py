@@ -116,7 +116,8 @@ def run_bench(feed: Feed, detector: Detector, seconds: float = 20.0,
               warmup_frames: int = 5) -> dict[str, object]:
     """Run the chain over ``seconds`` of camera time; returns the JSON-able figures."""
     fcfg = filter_cfg or FilterConfig(belt_speed_mm_s=feed.belt_speed_mm_s,
-                                      belt_direction_deg=feed.belt_direction_deg)
+                                      belt_direction_deg=feed.belt_direction_deg,
+                                      camera_centre_mm=getattr(feed, "camera_centre_mm", None))
     filt = TargetFilter(fcfg, feed.pixel_to_plane)
     n_frames = int(seconds * feed.fps)
     period = 1.0 / feed.fps
@@ -211,8 +212,10 @@ def run_bench(feed: Feed, detector: Detector, seconds: float = 20.0,
         "precision": v["precision"],
         "recall": v["recall"],
         "class_accuracy": v["class_accuracy"],
-        "position_error_mm": v["position_error_mm"],
-        "views": {"tp": view.tp, "fp": view.fp, "fn": view.fn},
+        # What the robot gets: the filter's merged, parallax-corrected objects.
+        "position_error_mm": obj.as_dict()["position_error_mm"],
+        "views": {"tp": view.tp, "fp": view.fp, "fn": view.fn,
+                  "position_error_mm_uncorrected": v["position_error_mm"]},
         "objects": obj.as_dict() | {"emitted": len(emitted), "expected": len(expected)},
         "confusion": {f"{a}->{b}": n for (a, b), n in sorted(view.confusion.items()) if a != b},
     }
@@ -239,7 +242,8 @@ def format_table(r: dict[str, object]) -> str:
         f"  drops                 {r['drops']}",
         f"  per view              precision {f(r['precision'])}  recall {f(r['recall'])}"
         f"  class accuracy {f(r['class_accuracy'])}",
-        f"  position error mm     p50 {f(pe['p50'], 2)}  p95 {f(pe['p95'], 2)}",  # type: ignore[index]
+        f"  position error mm     p50 {f(pe['p50'], 2)}  p95 {f(pe['p95'], 2)}"  # type: ignore[index]
+        "  (filter output, parallax-corrected)",
         f"  per object (filter)   precision {f(ob['precision'])}  recall {f(ob['recall'])}"  # type: ignore[index]
         f"  class accuracy {f(ob['class_accuracy'])}  emitted {ob['emitted']}"  # type: ignore[index]
         f" / expected {ob['expected']}",  # type: ignore[index]

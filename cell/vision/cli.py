@@ -41,7 +41,8 @@ def _bench(args: argparse.Namespace) -> int:
     det = make_detector(args.detector, args.model, args.labels, args.threads)
     fcfg = FilterConfig(belt_speed_mm_s=feed.belt_speed_mm_s,
                         belt_direction_deg=feed.belt_direction_deg, emit=args.emit,
-                        min_confidence=args.min_confidence)
+                        min_confidence=args.min_confidence,
+                        camera_centre_mm=getattr(feed, "camera_centre_mm", None))
     r = run_bench(feed, det, seconds=args.seconds, filter_cfg=fcfg)
     r["detector"] = args.detector
     r["scenario"] = args.scenario if args.source == "sim" else ""
@@ -65,7 +66,7 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default="paper-clean")
     p.add_argument("--seconds", type=float, default=20.0, help="seconds of camera time")
     p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--emit", choices=("confirm", "exit"), default="confirm")
+    p.add_argument("--emit", choices=("confirm", "settled", "exit"), default="settled")
     p.add_argument("--min-confidence", type=float, default=0.3)
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.set_defaults(func=_bench)

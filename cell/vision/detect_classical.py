@@ -1,9 +1,9 @@
 """Classical detector: belt-background model + contours + colour/shape features.
 
-Segmentation: a pixel is foreground when it differs (L1 distance in Lab, lightness
-weighted down so shading matters less) both from the belt's colour — a robust running
-median over the frame, which the belt dominates — and from a per-pixel background
-learnt where nothing was found (so static things beside the belt are ignored).
+Segmentation: a pixel is foreground when it differs (weighted L1 distance in Lab) from the
+per-pixel belt background: a temporal median of low-resolution frames, which learns the
+lens shading, the belt's streaks and anything static beside the belt, while objects,
+riding the belt, never stay long enough on one pixel to enter it.
 Blobs are cleaned by morphology; blobs much less solid than their hull (touching
 objects) are split by a distance-transform watershed.
 
@@ -32,17 +32,22 @@ DEFAULT_MODEL = Path(__file__).with_name("models") / "classical-sim.npz"
 
 @dataclass(frozen=True, slots=True)
 class ClassicalConfig:
-    threshold: float = 28.0  # weighted Lab L1 distance that counts as "not belt"
-    l_weight: float = 0.5  # lightness weight (shading changes L more than a, b)
+    threshold: float = 16.0  # weighted Lab L1 distance from the belt that counts as object
+    l_weight: float = 1.0  # lightness weight (grey objects differ from a grey belt in L only)
     min_area_px: int = 300
     max_area_frac: float = 0.5  # blobs larger than this fraction of the frame are lighting
     open_px: int = 3
     close_px: int = 5
-    bg_alpha: float = 0.05  # per-pixel background learning rate (where no object)
-    belt_alpha: float = 0.2  # belt colour smoothing
-    use_pixel_background: bool = True
+    bg_scale: int = 8  # background model resolution divisor (shading is smooth)
+    bg_window: int = 25  # samples in the temporal median
+    bg_every: int = 8  # frames between samples (25 × 8 frames ≈ 13 s of belt at 15 fps)
+    bg_min_samples: int = 5
     split_touching: bool = True
     split_solidity: float = 0.88  # below this a blob is tried as several objects
+    split_depth_px: float = 8.0  # concavity depth that may be a contact between objects
+    split_max_ratio: float = 2.5  # cut length / (sum of the two depths), at most
+    split_min_part_px: int = 2200  # every part of a cut must be object-sized …
+    split_min_width_px: float = 36.0  # … and object-wide (a bottle's neck is not)
     k: int = 7
     model: str = ""  # path to a learnt feature model (.npz); "" = shipped default
     # Learnt classes that are not targets (leaves, scraps, belt stains): never reported.
@@ -59,8 +64,10 @@ class ClassicalDetector:
         self.cfg = cfg
         self.names = names
         self.last_times = StageTimes()
-        self._belt: np.ndarray | None = None  # Lab belt colour (3,)
-        self._bg: np.ndarray | None = None  # per-pixel Lab background, float32
+        self._ring: np.ndarray | None = None  # low-res Lab samples for the median
+        self._ring_n = self._ring_i = self._frame_i = 0
+        self._bg_small: np.ndarray | None = None
+        self._bg_full: np.ndarray | None = None
         self._k_open = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(cfg.open_px),) * 2)
         self._k_close = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(cfg.close_px),) * 2)
         self._w = np.array([cfg.l_weight, 1.0, 1.0], np.float32)
@@ -116,53 +123,110 @@ class ClassicalDetector:
         return cv2.cvtColor(frame, cv2.COLOR_BGR2LAB)
 
     def foreground(self, frame_bgr: np.ndarray, lab: np.ndarray | None = None) -> np.ndarray:
-        """The object mask (uint8 0/255); updates the background models."""
+        """The object mask (uint8 0/255); updates the background model."""
         cfg = self.cfg
         if lab is None:
             lab = self._lab(frame_bgr)
-        sub = lab[::8, ::8].reshape(-1, 3)
-        belt_now = np.median(sub, axis=0).astype(np.float32)
-        self._belt = belt_now if self._belt is None else (
-            (1 - cfg.belt_alpha) * self._belt + cfg.belt_alpha * belt_now)
-        b = [float(round(c)) for c in self._belt]
-        d_belt = cv2.transform(cv2.absdiff(lab, (b[0], b[1], b[2], 0.0)), self._w.reshape(1, 3))
-        mask = cv2.threshold(d_belt, cfg.threshold, 255, cv2.THRESH_BINARY)[1]
-        if cfg.use_pixel_background:
-            if self._bg is None or self._bg.shape != lab.shape:
-                self._bg = lab.astype(np.float32)
-            bg8 = cv2.convertScaleAbs(self._bg)
-            d_px = cv2.transform(cv2.absdiff(lab, bg8), self._w.reshape(1, 3))
-            cv2.bitwise_and(mask, cv2.threshold(d_px, cfg.threshold, 255, cv2.THRESH_BINARY)[1],
-                            dst=mask)
+        bg = self._background(lab)
+        d = cv2.transform(cv2.absdiff(lab, bg), self._w.reshape(1, 3))
+        mask = cv2.threshold(d, cfg.threshold, 255, cv2.THRESH_BINARY)[1]
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._k_open)
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, self._k_close)
-        if cfg.use_pixel_background and self._bg is not None:
-            # Learn the background only where no object is (dilated, to spare edges).
-            learn = cv2.bitwise_not(cv2.dilate(mask, self._k_close, iterations=2))
-            cv2.accumulateWeighted(lab, self._bg, cfg.bg_alpha, mask=learn)
         return mask
 
-    def _split(self, blob: np.ndarray) -> list[np.ndarray]:
-        """Touching objects → separate contours, by watershed on the distance transform."""
-        dist = cv2.distanceTransform(blob, cv2.DIST_L2, 5)
-        peak = float(dist.max())
-        if peak <= 0:
-            return []
-        _, sure = cv2.threshold(dist, 0.5 * peak, 255, cv2.THRESH_BINARY)
-        sure = sure.astype(np.uint8)
-        n, markers = cv2.connectedComponents(sure)
-        if n <= 2:
-            return []
-        markers = markers + 1
-        markers[(blob > 0) & (sure == 0)] = 0
-        ws = cv2.watershed(cv2.cvtColor(blob, cv2.COLOR_GRAY2BGR), markers.astype(np.int32))
-        out = []
-        for m in range(2, n + 1):
-            part = (ws == m).astype(np.uint8) * 255
-            cs, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-            if cs:
-                out.append(max(cs, key=cv2.contourArea))
-        return out
+    def _background(self, lab: np.ndarray) -> np.ndarray:
+        """The belt as this camera sees it, per pixel (shading, streaks, rails), full size.
+
+        A temporal median of low-resolution frames sampled every ``bg_every`` frames: the
+        belt moves, so any object covers a pixel for a small part of the window and the
+        median is belt.  The median is refreshed a band of rows per frame (no latency
+        spikes).  Until enough samples exist, the frame's median colour stands in.
+        """
+        cfg = self.cfg
+        h, w = lab.shape[:2]
+        f = cfg.bg_scale
+        small = cv2.resize(lab, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
+        if self._ring is None or self._ring.shape[1:] != small.shape:
+            self._ring = np.empty((cfg.bg_window,) + small.shape, np.uint8)
+            self._ring_n = 0
+            self._ring_i = 0
+            self._frame_i = 0
+            self._bg_small = None
+        if self._frame_i % cfg.bg_every == 0:
+            self._ring[self._ring_i] = small
+            self._ring_i = (self._ring_i + 1) % cfg.bg_window
+            self._ring_n = min(self._ring_n + 1, cfg.bg_window)
+        self._frame_i += 1
+        if self._ring_n < cfg.bg_min_samples:
+            c = np.median(small.reshape(-1, 3), axis=0)
+            out = np.empty_like(lab)
+            out[:] = np.round(c).astype(np.uint8)
+            return out
+        if self._bg_small is None:
+            self._bg_small = np.median(self._ring[: self._ring_n], axis=0).astype(np.uint8)
+        else:
+            rows = small.shape[0]
+            band = max(1, -(-rows // cfg.bg_every))
+            r0 = (self._frame_i * band) % rows
+            r1 = min(rows, r0 + band)
+            self._bg_small[r0:r1] = np.median(self._ring[: self._ring_n, r0:r1], axis=0)
+        if self._bg_full is None or self._bg_full.shape != lab.shape:
+            self._bg_full = np.empty_like(lab)
+        cv2.resize(self._bg_small, (w, h), dst=self._bg_full, interpolation=cv2.INTER_LINEAR)
+        return self._bg_full
+
+    def _split(self, c: np.ndarray, depth: int = 0) -> list[np.ndarray]:
+        """Touching objects → separate contours, cut between two deep concavities.
+
+        Two convex objects pressed together leave two deep convexity defects facing each
+        other; the shortest cut between deep defects (relative to their depth) separates
+        them.  A cut is kept only if every part is object-sized (a bottle's neck is not).
+        """
+        cfg = self.cfg
+        if depth >= 3 or len(c) < 8:
+            return [c]
+        hull = cv2.convexHull(c, returnPoints=False)
+        if hull is None or len(hull) < 4:
+            return [c]
+        try:
+            dfx = cv2.convexityDefects(c, np.sort(hull, axis=0))
+        except cv2.error:
+            return [c]
+        if dfx is None:
+            return [c]
+        deep = [(int(f), d / 256.0) for _, _, f, d in dfx.reshape(-1, 4) if d / 256.0 >= cfg.split_depth_px]
+        if len(deep) < 2:
+            return [c]
+        pts = c[:, 0, :].astype(np.float64)
+        cands = []
+        for i in range(len(deep)):
+            for j in range(i + 1, len(deep)):
+                (fi, di), (fj, dj) = deep[i], deep[j]
+                L = float(np.hypot(*(pts[fi] - pts[fj])))
+                cands.append((L / (di + dj), fi, fj))
+        cands.sort()
+        x, y, w, h = cv2.boundingRect(c)
+        for ratio, fi, fj in cands[:4]:
+            if ratio > cfg.split_max_ratio:
+                break
+            m = np.zeros((h + 2, w + 2), np.uint8)
+            off = np.array([1 - x, 1 - y])
+            cv2.drawContours(m, [c], -1, 255, -1, offset=tuple(int(o) for o in off))
+            p0 = tuple(int(v) for v in pts[fi] + off)
+            p1 = tuple(int(v) for v in pts[fj] + off)
+            cv2.line(m, p0, p1, 0, 2)
+            cs, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            parts = [p for p in cs if cv2.contourArea(p) >= cfg.min_area_px]
+            if len(parts) < 2 or any(
+                    cv2.contourArea(p) < cfg.split_min_part_px
+                    or min(cv2.minAreaRect(p)[1]) < cfg.split_min_width_px for p in parts):
+                continue
+            out: list[np.ndarray] = []
+            for p in parts:
+                p = p - off.astype(np.int32)
+                out += self._split(p, depth + 1)
+            return out
+        return [c]
 
     def blobs(self, mask: np.ndarray) -> list[np.ndarray]:
         cfg = self.cfg
@@ -176,14 +240,8 @@ class ClassicalDetector:
             if cfg.split_touching:
                 hull = cv2.contourArea(cv2.convexHull(c))
                 if hull > 0 and a / hull < cfg.split_solidity:
-                    x, y, w, h = cv2.boundingRect(c)
-                    blob = np.zeros((h + 2, w + 2), np.uint8)
-                    cv2.drawContours(blob, [c], -1, 255, -1, offset=(1 - x, 1 - y))
-                    parts = self._split(blob)
-                    if len(parts) > 1:
-                        out += [p + np.array([x - 1, y - 1], np.int32) for p in parts
-                                if cv2.contourArea(p) >= cfg.min_area_px]
-                        continue
+                    out += self._split(c)
+                    continue
             out.append(c)
         return out
 

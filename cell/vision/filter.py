@@ -7,8 +7,17 @@ class); then merge views of the same object across consecutive frames by belt-pl
 position, advanced by the belt travel between exposures.  A merged object carries a class
 vote and its best view (highest confidence, nearest the image centre).
 
-Emission (``emit``): ``"confirm"`` sends an object once, as soon as it has ``min_hits``
-views (low latency); ``"exit"`` sends it once when it leaves the view (every view voted).
+Emission (``emit``), each object once: ``"confirm"`` as soon as it has ``min_hits`` views
+(lowest latency); ``"settled"`` once it has travelled ``settle_mm`` in view (enough views
+for the class vote and the height estimate) or when it leaves the view; ``"exit"`` when
+it leaves the view (every view voted).
+
+Parallax: the camera sees an object's outline at some height above the belt, so mapped
+onto the belt plane it appears pushed away from the camera's nadir by ``k = H / (H - h)``
+(H camera height).  With the camera centre known (``camera_centre_mm``, from the
+calibration) the filter estimates ``h`` from the object's apparent speed (``k`` times the
+belt speed, motion parallax) once the object has moved ``parallax_span_mm`` in view, or
+from a per-class height prior (``a × width + b``), and corrects centre and size.
 """
 from __future__ import annotations
 
@@ -46,7 +55,16 @@ class FilterConfig:
     merge_gate_mm: float = 25.0
     min_hits: int = 2
     max_missed: int = 2  # frames without a view before an object is closed
-    emit: str = "confirm"  # "confirm" | "exit"
+    emit: str = "settled"  # "confirm" | "settled" | "exit"
+    settle_mm: float = 200.0
+    # Camera centre in the plane frame (x, y, height above the belt); None = no parallax fix.
+    camera_centre_mm: tuple[float, float, float] | None = None
+    parallax: str = "auto"  # "auto" (motion, else prior) | "prior" | "off"
+    parallax_span_mm: float = 120.0
+    # Outline height above the belt per label: a × width + b (mm); "*" for the rest.
+    height_prior: tuple[tuple[str, float, float], ...] = (
+        ("plastic_bottle", 0.8, 0.0), ("glass_bottle", 0.8, 0.0), ("metal_can", 0.8, 0.0),
+        ("fruit", 0.8, 0.0), ("carton", 0.0, 40.0), ("bag", 0.0, 10.0), ("*", 0.0, 35.0))
 
     def threshold(self, label: str) -> float:
         for k, v in self.class_confidence:
@@ -78,12 +96,16 @@ class _Track:
     hits: int = 0
     missed: int = 0
     emitted: bool = False
+    ts: list[float] = field(default_factory=list)  # view times (s) and along-belt positions
+    along: list[float] = field(default_factory=list)
 
 
 class TargetFilter:
     def __init__(self, cfg: FilterConfig, pixel_to_plane: PixelToPlane) -> None:
-        if cfg.emit not in ("confirm", "exit"):
-            raise ValueError(f"emit must be 'confirm' or 'exit', not {cfg.emit!r}")
+        if cfg.emit not in ("confirm", "settled", "exit"):
+            raise ValueError(f"emit must be 'confirm', 'settled' or 'exit', not {cfg.emit!r}")
+        if cfg.parallax not in ("auto", "prior", "off"):
+            raise ValueError(f"parallax must be 'auto', 'prior' or 'off', not {cfg.parallax!r}")
         self.cfg = cfg
         self.p2p = pixel_to_plane
         a = math.radians(cfg.belt_direction_deg)
@@ -112,9 +134,15 @@ class TargetFilter:
 
     def to_plane(self, d: RawDetection) -> tuple[float, float, float, float, float]:
         """Centre (x, y), short-edge angle, width and length on the belt plane."""
-        x, y = self.p2p(d.cx, d.cy)
         c = d.corners()
-        p = np.array([self.p2p(float(u), float(v)) for u, v in c])
+        many = getattr(self.p2p, "many", None)
+        if many is not None:  # one call for the centre and the four corners
+            q = many(np.vstack([[d.cx, d.cy], c]))
+            x, y = float(q[0, 0]), float(q[0, 1])
+            p = q[1:]
+        else:
+            x, y = self.p2p(d.cx, d.cy)
+            p = np.array([self.p2p(float(u), float(v)) for u, v in c])
         short = ((p[0] - p[1]) + (p[3] - p[2])) / 2.0
         long_ = ((p[1] - p[2]) + (p[0] - p[3])) / 2.0
         w, ln = float(np.hypot(*short)), float(np.hypot(*long_))
@@ -199,14 +227,17 @@ class TargetFilter:
                 self._tracks.append(tr)
         out: list[Detection] = []
         keep: list[_Track] = []
+        emit = self.cfg.emit
         for tr in self._tracks:
             if tr.t_ns != t_exposure_ns:  # not seen in this frame
                 tr.missed += 1
             if tr.missed > self.cfg.max_missed:
-                if self.cfg.emit == "exit" and tr.hits >= self.cfg.min_hits:
+                if emit != "confirm" and not tr.emitted and tr.hits >= self.cfg.min_hits:
                     out.append(self._detection(tr))
                 continue
-            if self.cfg.emit == "confirm" and not tr.emitted and tr.hits >= self.cfg.min_hits:
+            if not tr.emitted and tr.hits >= self.cfg.min_hits and (
+                    emit == "confirm"
+                    or (emit == "settled" and self._span(tr) >= self.cfg.settle_mm)):
                 tr.emitted = True
                 out.append(self._detection(tr))
             keep.append(tr)
@@ -224,27 +255,71 @@ class TargetFilter:
     def open_tracks(self) -> int:
         return len(self._tracks)
 
+    @staticmethod
+    def _span(tr: _Track) -> float:
+        return max(tr.along) - min(tr.along) if tr.along else 0.0
+
     def _add_view(self, tr: _Track, v: _View) -> None:
         tr.x, tr.y, tr.t_ns = v.x, v.y, v.t_ns
+        tr.ts.append(v.t_ns * 1e-9)
+        tr.along.append(v.x * self._dir[0] + v.y * self._dir[1])
         tr.hits += 1
         tr.missed = 0
         tr.votes[v.raw.label] = tr.votes.get(v.raw.label, 0.0) + v.raw.confidence
         if v.score > tr.best.score or tr.best is v:
             tr.best = v
 
+    def prior_height(self, label: str, width_mm: float) -> float:
+        """Outline height for a label from its apparent width (solved for the parallax)."""
+        cam = self.cfg.camera_centre_mm
+        H = cam[2] if cam else math.inf
+        a, b = 0.0, 0.0
+        for lab, aa, bb in self.cfg.height_prior:
+            if lab == label or lab == "*":
+                a, b = aa, bb
+                if lab == label:
+                    break
+        # h = a·w_true + b with w_true = w·(H − h)/H  →  h = (a·w + b) / (1 + a·w/H)
+        return (a * width_mm + b) / (1.0 + a * width_mm / H)
+
+    def parallax_k(self, tr: _Track, label: str) -> tuple[float, str]:
+        """The apparent magnification of an object's outline, and how it was found."""
+        cam = self.cfg.camera_centre_mm
+        if cam is None or self.cfg.parallax == "off":
+            return 1.0, "off"
+        H = cam[2]
+        speed = math.hypot(*self._v)
+        if (self.cfg.parallax == "auto" and self._v_known and speed > 1.0 and len(tr.ts) >= 6
+                and self._span(tr) >= self.cfg.parallax_span_mm):
+            t = np.array(tr.ts)
+            slope = float(np.polyfit(t - t.mean(), np.array(tr.along), 1)[0])
+            k = slope / speed
+            if 1.0 - 1e-3 <= k <= H / (H - 0.6 * H):  # plausible: 0 .. 0.6 H tall
+                return max(k, 1.0), "motion"
+        h = self.prior_height(label, tr.best.width_mm)
+        return H / (H - min(h, 0.6 * H)), "prior"
+
     def _detection(self, tr: _Track) -> Detection:
         label = max(tr.votes.items(), key=lambda kv: kv[1])[0]
         b = tr.best
+        x, y, w, ln = b.x, b.y, b.width_mm, b.length_mm
+        k, _ = self.parallax_k(tr, label)
+        cam = self.cfg.camera_centre_mm
+        if cam is not None and k != 1.0:
+            # The outline was seen magnified by k about the nadir: shrink it back.
+            x = cam[0] + (x - cam[0]) / k
+            y = cam[1] + (y - cam[1]) / k
+            w, ln = w / k, ln / k
         return Detection(
             t_exposure_ns=b.t_ns,
             label=label,
             confidence=min(1.0, tr.votes[label] / tr.hits),
             u=b.raw.cx,
             v=b.raw.cy,
-            x_mm=b.x,
-            y_mm=b.y,
+            x_mm=x,
+            y_mm=y,
             angle_deg=b.angle_deg,
-            width_mm=b.width_mm,
-            length_mm=b.length_mm,
+            width_mm=w,
+            length_mm=ln,
             track_id=tr.tid,
         )

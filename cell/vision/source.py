@@ -202,3 +202,29 @@ class Recorder:
     def close(self) -> None:
         self._f.close()
         self.source.close()
+
+
+def open_source(spec: str, latency_ms: float = 0.0, fps: float | None = None,
+                size: tuple[int, int] | None = None,
+                sim: Callable[[], tuple[np.ndarray, int | None] | None] | None = None,
+                record: str = "") -> FrameSource:
+    """A source from its ``cell.yaml`` spelling (``devices.camera.source``).
+
+    ``"0"`` a device index, ``"folder:PATH"`` or an existing directory a replay, ``"sim"``
+    the simulator's camera (``sim`` is then the callable giving ``(frame, exposure_ns)``),
+    anything else a file or stream URL for VideoCapture.  ``record`` wraps the source in
+    a :class:`Recorder` writing into that folder.
+    """
+    lat = int(latency_ms * 1e6)
+    src: FrameSource
+    if spec == "sim":
+        if sim is None:
+            raise ValueError("camera source 'sim' needs the simulator's frame callable")
+        src = CallableSource(sim, latency_ns=lat)
+    elif spec.startswith("folder:") or (spec and Path(spec).is_dir()):
+        path = spec.removeprefix("folder:")
+        period = int(1e9 / fps) if fps else 0
+        src = FolderSource(path, latency_ns=lat, period_ns=period, realtime=bool(fps))
+    else:
+        src = VideoCaptureSource(spec, latency_ns=lat, size=size, fps=fps)
+    return Recorder(src, record) if record else src

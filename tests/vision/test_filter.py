@@ -61,7 +61,7 @@ def test_duplicates_across_frames_merge_with_class_vote():
 
 
 def test_confirm_mode_sends_once_at_min_hits():
-    f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, min_hits=2), p2p)
+    f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, min_hits=2, emit="confirm"), p2p)
     sent = [f.update([box_at(60 + 10 * i, 150)], (i + 1) * DT, SHAPE) for i in range(6)]
     assert [len(s) for s in sent] == [0, 1, 0, 0, 0, 0]
     assert sent[1][0].track_id == 1
@@ -117,7 +117,7 @@ def test_unknown_speed_is_estimated():
 
 
 def test_roi_size_and_class_confidence():
-    cfg = FilterConfig(min_hits=1, roi_across_mm=(50.0, 250.0), min_width_mm=20.0,
+    cfg = FilterConfig(min_hits=1, emit="confirm", roi_across_mm=(50.0, 250.0), min_width_mm=20.0,
                        max_length_mm=150.0, class_confidence=(("bag", 0.8),))
     f = TargetFilter(cfg, p2p)
     raws = [
@@ -131,7 +131,7 @@ def test_roi_size_and_class_confidence():
     assert [d.label for d in out] == ["metal_can"]
     assert f.rejected == {"roi": 1, "size": 2, "confidence": 1}
     # Belt running along image v: ROI is measured across it, i.e. along x.
-    f2 = TargetFilter(FilterConfig(min_hits=1, belt_direction_deg=90.0,
+    f2 = TargetFilter(FilterConfig(min_hits=1, emit="confirm", belt_direction_deg=90.0,
                                    roi_across_mm=(-250.0, -50.0)), p2p)
     assert len(f2.update([box_at(100, 150), box_at(20, 150, l_mm=30)], DT, SHAPE)) == 1
 
@@ -144,3 +144,31 @@ def test_flush_sends_pending():
     with pytest.raises(ValueError):
         TargetFilter(FilterConfig(emit="never"), p2p)
     assert math.isinf(FilterConfig().roi_along_mm[1])
+
+
+@pytest.mark.parametrize("mode", ["auto", "prior"])
+def test_parallax_from_motion_and_prior(mode):
+    # Camera 800 mm above (200, 150); a 60 mm wide can whose outline is seen 48 mm up
+    # (the prior's 0.8 × width) appears magnified by k about the nadir.
+    N = (200.0, 150.0, 800.0)
+    h = 48.0
+    k = 800.0 / (800.0 - h)
+    cfg = FilterConfig(belt_speed_mm_s=100.0, emit="exit", camera_centre_mm=N, parallax=mode)
+    f = TargetFilter(cfg, p2p)
+    frames = []
+    true_pos = []
+    for i in range(20):
+        x, y = 60 + 10 * i, 100.0  # true centre (footprint), 50 mm off the nadir across
+        true_pos.append((x, y))
+        qx, qy = N[0] + k * (x - N[0]), N[1] + k * (y - N[1])
+        frames.append([box_at(qx, qy, w_mm=60 * k, l_mm=120 * k)])
+    out = run(f, frames + [[]] * 3)
+    assert len(out) == 1
+    d = out[0]
+    i = d.t_exposure_ns // DT - 1
+    assert (d.x_mm, d.y_mm) == pytest.approx(true_pos[i], abs=0.3)
+    assert (d.width_mm, d.length_mm) == pytest.approx((60.0, 120.0), abs=0.3)
+    # Without the camera centre the outline's apparent position is off by several mm.
+    f0 = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit"), p2p)
+    d0 = run(f0, frames + [[]] * 3)[0]
+    assert abs(d0.y_mm - 100.0) > 2.5

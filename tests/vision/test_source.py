@@ -84,3 +84,19 @@ def test_videocapture_file(tmp_path):
     assert n == 4
     with pytest.raises(OSError):
         VideoCaptureSource(str(tmp_path / "nope.avi"))
+
+
+def test_open_source_spellings(tmp_path):
+    from cell.vision.source import open_source
+
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    s = open_source(f"folder:{tmp_path}")
+    assert isinstance(s, FolderSource) and s.read() is not None
+    assert isinstance(open_source(str(tmp_path)), FolderSource)
+    s = open_source("sim", latency_ms=60, sim=lambda: (np.zeros((4, 4, 3), np.uint8), None),
+                    record=str(tmp_path / "rec"))
+    f = s.read()
+    assert f is not None and f.t_capture_ns - f.t_exposure_ns == 60_000_000
+    assert isinstance(s, Recorder) and s.written == 1
+    with pytest.raises(ValueError):
+        open_source("sim")
