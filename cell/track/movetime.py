@@ -1,6 +1,8 @@
 """Move-time models the scheduler can use (swappable behind one call signature).
 
-``model(p0, p1, speed_scale) -> seconds`` with p = (x, y, z, r), mm and degrees, rest to rest.
+``model(p0, p1, speed_scale, accel_scale) -> seconds`` with p = (x, y, z, r), mm and degrees,
+rest to rest.  ``speed_scale`` scales the speed only (a ``RobotCommand`` keeps ``accel_pct``
+at 100 unless set), ``accel_scale`` the acceleration and deceleration.
 :class:`TrapezoidMoveTime` is a closed form of the same trapezoid that ``cell.kin.motion`` plans
 (straight line, symmetric accel/decel, rotation axis in parallel) -- about ten times cheaper,
 which matters when 50 targets are ranked.  :class:`KinMoveTime` calls ``cell.kin.motion`` itself
@@ -13,8 +15,8 @@ from typing import Any, Protocol, Sequence
 
 
 class MoveTimeModel(Protocol):
-    def __call__(self, p0: Sequence[float], p1: Sequence[float],
-                 speed_scale: float = 1.0) -> float: ...
+    def __call__(self, p0: Sequence[float], p1: Sequence[float], speed_scale: float = 1.0,
+                 accel_scale: float = 1.0) -> float: ...
 
 
 def _trap(length: float, v: float, a: float) -> float:
@@ -42,11 +44,11 @@ class TrapezoidMoveTime:
         return cls(limits.v_max, min(limits.a_max, limits.d_max), limits.r_speed,
                    limits.r_accel, bool(getattr(limits, "scurve", False)))
 
-    def __call__(self, p0: Sequence[float], p1: Sequence[float],
-                 speed_scale: float = 1.0) -> float:
+    def __call__(self, p0: Sequence[float], p1: Sequence[float], speed_scale: float = 1.0,
+                 accel_scale: float = 1.0) -> float:
         k = min(max(speed_scale, 0.01), 1.0)
         # cycloidal ramps cover the same distance as a trapezoid at half the acceleration
-        ka = k * (0.5 if self.scurve else 1.0)
+        ka = min(max(accel_scale, 0.01), 1.0) * (0.5 if self.scurve else 1.0)
         dx = p1[0] - p0[0]
         dy = p1[1] - p0[1]
         dz = p1[2] - p0[2]
@@ -59,7 +61,7 @@ class TrapezoidMoveTime:
 
 
 class KinMoveTime:
-    """Adapter to ``cell.kin.motion.move_time`` (speed_scale applied to speed, accel and decel)."""
+    """Adapter to ``cell.kin.motion.move_time``."""
 
     __slots__ = ("limits", "_mt")
 
@@ -69,12 +71,12 @@ class KinMoveTime:
         self.limits = motion.DEFAULT_LIMITS if limits is None else limits
         self._mt = motion.move_time
 
-    def __call__(self, p0: Sequence[float], p1: Sequence[float],
-                 speed_scale: float = 1.0) -> float:
+    def __call__(self, p0: Sequence[float], p1: Sequence[float], speed_scale: float = 1.0,
+                 accel_scale: float = 1.0) -> float:
         lim = self.limits
-        if speed_scale != 1.0:
-            pct = 100.0 * speed_scale
-            lim = lim.scaled(pct, pct, pct)
+        if speed_scale != 1.0 or accel_scale != 1.0:
+            a = 100.0 * accel_scale
+            lim = lim.scaled(100.0 * speed_scale, a, a)
         return self._mt(tuple(p0), tuple(p1), lim)
 
 

@@ -46,6 +46,11 @@ class TrackParams:
     approach_speed_pct: float = 60.0
     # baseline (reference) policy
     baseline_prepare_latency_s: float = 0.4
+    # the reference descends "at approach speed"; its fixed 400 ms prepare latency is the time
+    # from that command to the trace start, i.e. it was tuned to its robot's descent time.
+    # None: choose the descent speed so the descent takes that long on this robot (the
+    # reference's operating point); a number: that speed in percent, as is.
+    baseline_approach_speed_pct: float | None = None
     baseline_trace_extra_s: float = 0.5
     baseline_tick_ns: int = 30_000_000
     baseline_queue: int = 20

@@ -193,8 +193,9 @@ class InterceptPolicy(_PolicyBase):
     name = "intercept"
 
     def __init__(self, *args: Any, horizon_s: float = 4.0, iterations: int = 4,
-                 max_candidates: int = 16, **kwargs: Any) -> None:
+                 max_candidates: int = 16, max_wait_s: float = 0.15, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        self.max_wait_s = max_wait_s  # plans idling longer yield to any that do not
         self.max_candidates = max_candidates  # intercepts solved per call at most
         self.horizon_s = horizon_s  # ignore targets that reach the window later than this
         self.iterations = iterations
@@ -229,6 +230,7 @@ class InterceptPolicy(_PolicyBase):
         ranked.sort()
         q = _xyzr(robot)
         budget = self.max_candidates
+        waiting: PickPlan | None = None
         for _, _, _, t in ranked:
             budget -= 1
             if budget < 0:  # bounded time per call: the rest waits for the next call
@@ -238,9 +240,15 @@ class InterceptPolicy(_PolicyBase):
             if choice is None:
                 continue
             plan = self._intercept(t, choice, now_ns, s_now, v, q, up, down)
-            if plan is not None:
+            if plan is None:
+                continue
+            if plan.wait_s <= self.max_wait_s:
                 return plan
-        return None
+            # a target still upstream of the window would leave the robot idle: take it only
+            # if nothing can be picked meanwhile (then it is the pre-positioned next one)
+            if waiting is None:
+                waiting = plan
+        return waiting
 
     def pre_position(self, now_ns: int, from_pose: Any, targets: Iterable[Target],
                      belt: BeltTracker, exclude: Iterable[int] = ()
@@ -368,6 +376,20 @@ class BaselinePolicy(_PolicyBase):
             return True
         return now_ns == self._tick_now
 
+    def _speed_for(self, p0: Sequence[float], p1: Sequence[float], duration_s: float) -> float:
+        """Speed percent (1..100) at which the move p0 → p1 lasts about ``duration_s``."""
+        mt = self.move_time
+        if mt(p0, p1, 1.0) >= duration_s:
+            return 100.0
+        lo, hi = 0.01, 1.0  # move time falls with the scale: bisect
+        for _ in range(20):
+            mid = 0.5 * (lo + hi)
+            if mt(p0, p1, mid) > duration_s:
+                lo = mid
+            else:
+                hi = mid
+        return max(1.0, 100.0 * hi)
+
     def _trace_mm(self, choice: ToolChoice, v: float) -> float:
         return abs(v) * (choice.dwell_s + self.params.baseline_trace_extra_s)
 
@@ -438,8 +460,14 @@ class BaselinePolicy(_PolicyBase):
             return MoveSpec(x, y, z, r, speed_pct=p.travel_speed_pct, wait=True)
         if stage is Stage.DESCEND:  # to where it will be after the prepare latency, wait
             at = now_ns + int(p.baseline_prepare_latency_s * 1e9)
-            return MoveSpec(*self._flange_at(plan, at, belt), speed_pct=p.approach_speed_pct,
-                            wait=True)
+            target = self._flange_at(plan, at, belt)
+            speed = p.baseline_approach_speed_pct
+            if speed is None:
+                start = _xyzr(robot) if robot is not None else plan.approach
+                # the descent plus half a polling tick should last the prepare latency
+                speed = self._speed_for(start, target, p.baseline_prepare_latency_s
+                                        - 0.5 * p.baseline_tick_ns * 1e-9)
+            return MoveSpec(*target, speed_pct=speed, wait=True)
         if stage is Stage.GRASP:  # slow trace along the belt, HALT after the close time
             v = belt.velocity if belt is not None else plan.v_mm_s
             trace = self._trace_mm(plan.choice, v)

@@ -58,6 +58,8 @@ def test_trapezoid_matches_kinematics_model():
                    ((-400, 90, -810, 10), (200, 250, -900, 95))]:
         assert fast(p0, p1) == pytest.approx(kin(p0, p1), rel=1e-6)
         assert fast(p0, p1, 0.5) == pytest.approx(kin(p0, p1, 0.5), rel=1e-6)
+        assert fast(p0, p1, 0.3, 0.2) == pytest.approx(kin(p0, p1, 0.3, 0.2), rel=1e-6)
+        assert fast(p0, p1, 0.3) < fast(p0, p1, 0.3, 0.3)  # speed only: accel stays
 
 
 def test_intercept_meets_the_object(bmap, params, book, ws):
