@@ -911,11 +911,14 @@ class Ops:
                  sighup: bool = True, check_s: float = 0.25,
                  ready_when: Callable[[Mapping[str, Any]], bool] = devices_connected,
                  tcp_port: int | None = None, token_file: Path | str | None = None,
-                 notifier: Any = None):
+                 notifier: Any = None,
+                 on_reload: Callable[[tuple[Any, ...]], int] | None = None,
+                 stats: Callable[[], dict[str, Any]] | None = None):
         from cell.sdnotify import Notifier, WatchdogPinger
 
         self.runtime = runtime
-        self.handler = handler if handler is not None else RuntimeHandler(runtime, cfg)
+        self.handler = handler if handler is not None else \
+            RuntimeHandler(runtime, cfg, on_reload=on_reload, stats=stats)
         self.server = ApiServer(socket_path if socket_path is not None else cfg.paths.socket,
                                 self.handler, tcp_port=tcp_port, token_file=token_file,
                                 watch=cfg.paths.recipes if watch_recipes else None)

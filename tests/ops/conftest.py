@@ -1,11 +1,8 @@
 from __future__ import annotations
 
-import json
-import socket
 import sys
-import time
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Callable, Iterator
 
 import pytest
 
@@ -14,7 +11,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from cell.api import ApiServer  # noqa: E402
 from ops_fakecell import FakeCell  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[2]
+from ops_helpers import REPO, Raw, wait_until  # noqa: E402,F401
 
 
 @pytest.fixture
@@ -41,35 +38,6 @@ def server(short_tmp: Path, cell: FakeCell) -> Iterator[ApiServer]:
     srv.stop()
 
 
-class Raw:
-    """A raw line client, to send what ApiClient never would."""
-
-    def __init__(self, path: Path | str):
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        self.sock.settimeout(20)
-        self.sock.connect(str(path))
-        self.buf = b""
-
-    def send(self, data: bytes) -> None:
-        self.sock.sendall(data)
-
-    def line(self) -> dict[str, Any]:
-        while b"\n" not in self.buf:
-            chunk = self.sock.recv(65536)
-            if not chunk:
-                raise EOFError("server closed the connection")
-            self.buf += chunk
-        line, self.buf = self.buf.split(b"\n", 1)
-        return json.loads(line)
-
-    def ask(self, obj: Any) -> dict[str, Any]:
-        self.send(json.dumps(obj).encode() + b"\n")
-        return self.line()
-
-    def close(self) -> None:
-        self.sock.close()
-
-
 @pytest.fixture
 def raw(server: ApiServer) -> Iterator[Callable[[], Raw]]:
     made: list[Raw] = []
@@ -84,9 +52,3 @@ def raw(server: ApiServer) -> Iterator[Callable[[], Raw]]:
         r.close()
 
 
-def wait_until(cond: Callable[[], bool], timeout: float = 20.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)

@@ -17,7 +17,7 @@ from cell.api import (ApiServer, ApiStartError, JogAction, RequestError, jog_com
 from cell.apiclient import ApiClient, CellNotRunning, CellRefused
 from cell.image import Command, CommandKind
 
-from conftest import Raw, wait_until
+from ops_helpers import Raw, wait_until
 
 
 # ---------------------------------------------------------------- every request type

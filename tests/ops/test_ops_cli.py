@@ -12,7 +12,7 @@ import pytest
 from cell.image import CommandKind
 from cell.ops_cli import format_status, register
 
-from conftest import REPO
+from ops_helpers import REPO
 
 
 def run(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:

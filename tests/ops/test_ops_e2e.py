@@ -16,7 +16,7 @@ from cell.runtime import CellRuntime
 from cell.runtime_cli import SimIOPlant, build_controller
 from cell.sdnotify import Notifier, WatchdogPinger
 
-from conftest import REPO, wait_until
+from ops_helpers import REPO, wait_until
 
 
 class StallablePlant(SimIOPlant):

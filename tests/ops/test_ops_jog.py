@@ -1,62 +1,16 @@
 """`cell jog` driven through a real pseudo-terminal against the API server and a fake cell."""
 from __future__ import annotations
 
-import os
 import re
-import subprocess
 import sys
 import termios
-import threading
 
 import pytest
 
 from cell.image import CommandKind
 from cell.jog import split_keys
 
-from conftest import REPO, wait_until
-
-
-class Pty:
-    """Runs a command on a pty and collects everything it prints."""
-
-    def __init__(self, argv: list[str]):
-        self.master, self.slave = os.openpty()
-        env = dict(os.environ, PYTHONPATH=str(REPO), TERM="xterm")
-        self.proc = subprocess.Popen(argv, stdin=self.slave, stdout=self.slave, stderr=self.slave,
-                                     env=env, cwd=REPO, start_new_session=True)
-        self.out = bytearray()
-        self.lock = threading.Lock()
-        self.reader = threading.Thread(target=self._read, daemon=True)
-        self.reader.start()
-
-    def _read(self) -> None:
-        while True:
-            try:
-                chunk = os.read(self.master, 4096)
-            except OSError:
-                return
-            if not chunk:
-                return
-            with self.lock:
-                self.out += chunk
-
-    def text(self) -> str:
-        with self.lock:
-            return self.out.decode("utf-8", "replace")
-
-    def screen(self) -> str:
-        """The last full screen drawn (everything after the last clear)."""
-        return self.text().rsplit("\x1b[2J", 1)[-1]
-
-    def type(self, keys: str) -> None:
-        os.write(self.master, keys.encode())
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(30)
-        os.close(self.slave)
-        os.close(self.master)
+from ops_helpers import REPO, Pty, wait_until
 
 
 @pytest.fixture

@@ -6,7 +6,6 @@ import dataclasses
 import shutil
 import sys
 import threading
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -16,8 +15,8 @@ from cell.apiclient import ApiClient, CellRefused
 from cell.config import load_config
 from cell.image import CommandKind
 
-from conftest import REPO, wait_until
-from test_ops_jog import Pty
+from ops_helpers import REPO, wait_until
+from ops_helpers import Pty
 
 
 class FakeRuntime:

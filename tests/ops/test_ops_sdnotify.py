@@ -6,13 +6,12 @@ import socket
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import pytest
 
 from cell.sdnotify import Notifier, WatchdogPinger
 
-from conftest import REPO
+from ops_helpers import REPO
 
 
 @pytest.fixture

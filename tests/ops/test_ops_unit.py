@@ -5,11 +5,10 @@ import configparser
 import os
 import shutil
 import subprocess
-from pathlib import Path
 
 import pytest
 
-from conftest import REPO
+from ops_helpers import REPO
 
 UNIT = REPO / "tools" / "cell.service"
 
