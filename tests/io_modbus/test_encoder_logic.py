@@ -80,3 +80,33 @@ def test_offline_before_first_answer_and_error_on_exception() -> None:
     bus._polls[0].on_reply(Reply(ReplyKind.EXCEPTION, 5, error="ILLEGAL_ADDRESS (0x02)", code=2))
     s = enc.snapshot()
     assert s.health == Health.ERROR and "ILLEGAL_ADDRESS" in s.error
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=60, deadline=None)
+@given(start=st.integers(0, 51199),
+       steps=st.lists(st.tuples(st.integers(1, 60), st.floats(-480.0, 480.0)), min_size=2, max_size=60),
+       glitch_at=st.integers(0, 59), glitch=st.integers(3000, 48000))
+def test_unwrapped_count_follows_any_plausible_motion(start, steps, glitch_at, glitch) -> None:
+    """Any belt motion under the speed limit, sampled at any rate, unwraps to the true count;
+    one spurious sample anywhere is rejected and does not disturb it."""
+    enc, feed = make()
+    cpmm = enc.counts_per_mm
+    t, true = 1 * MS, float(start)
+    feed(start, t)
+    base = enc.snapshot(t).count
+    glitched = False
+    for i, (dt_ms, speed) in enumerate(steps):
+        t += dt_ms * MS
+        true += speed * cpmm * dt_ms / 1000.0
+        raw = int(true) % 51200
+        if i == glitch_at and 0 < i < len(steps) - 1:
+            feed((raw + glitch) % 51200, t)  # a spurious sample in place of this one
+            glitched = True
+            continue
+        feed(raw, t)
+    s = enc.snapshot(t)
+    assert s.count - base == int(true) - start
+    assert s.rejected_jumps == (1 if glitched else 0)
