@@ -10,7 +10,7 @@ import pytest
 from cell.image import CommandKind
 from cell.jog import split_keys
 
-from ops_helpers import REPO, Pty, wait_until
+from ops_helpers import Pty, wait_until
 
 
 @pytest.fixture
