@@ -165,7 +165,7 @@ def detect_corners(gray: np.ndarray, spec: BoardSpec | None = None, blur_px: flo
     if gray.ndim == 3:
         gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
     cands: list[tuple[str, np.ndarray]] = []
-    ok, c = cv2.findChessboardCornersSB(gray, pattern, flags=cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
+    ok, c = cv2.findChessboardCornersSB(gray, pattern, flags=cv2.CALIB_CB_ACCURACY)
     if ok:
         cands.append(("sb", c.reshape(-1, 2).astype(np.float64)))
     ok, c = cv2.findChessboardCorners(gray, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
@@ -221,8 +221,9 @@ def calibrate(images: Iterable[tuple[str, np.ndarray]], spec: BoardSpec | None =
     found: list[tuple[int, np.ndarray]] = []
     size: tuple[int, int] | None = None
     items = list(images)
-    if not items:
-        raise CameraCalibrationError("no images given")
+    if len(items) < min_images:
+        raise CameraCalibrationError(f"only {len(items)} images given, need {min_images} (at least) of the board "
+                                     f"spread over the field of view")
     for name, img in items:
         gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
         s = (gray.shape[1], gray.shape[0])

@@ -47,7 +47,7 @@ def test_markers_drawn_in_corner_squares():
 
 
 def test_pdf_is_a4(tmp_path):
-    p = write_board(tmp_path / "board.pdf")
+    p = write_board(tmp_path / "board.pdf", dpi=100)
     data = p.read_bytes()
     assert data.startswith(b"%PDF")
     import re

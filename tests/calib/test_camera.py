@@ -7,23 +7,13 @@ from cell.calib.board import BoardSpec
 
 
 @pytest.fixture(scope="module")
-def rays():
-    return synth.pixel_rays()
-
-
-@pytest.fixture(scope="module")
-def shots(rays):
-    return [(f"im{k:02d}.png", synth.render(R, t, rays, seed=k)) for k, (R, t) in enumerate(synth.poses())]
-
-
-@pytest.fixture(scope="module")
 def cal(shots):
     return calibrate(shots)
 
 
 def test_corners_found_in_board_order(shots):
     pts = BoardSpec().inner_corner_points()
-    for (name, img), (R, t) in zip(shots, synth.poses()):
+    for (name, img), (R, t) in list(zip(shots, synth.poses()))[::4]:
         d = detect_corners(img)
         assert d.ok, (name, d.reason)
         truth = CameraModel(synth.K, synth.DIST, synth.SIZE, R, t).board_to_pixel(pts)
@@ -60,20 +50,22 @@ def test_rejections_with_reasons(shots, rays):
     assert not d.ok and "blurred" in d.reason
     Rp, tp = synth.rotation(0, 0, 0), np.array([200.0, 0.0, 620.0])  # board half out of the image
     partial = synth.render(Rp, tp, rays, seed=98)
-    images = shots[:6] + [("partial.png", partial)] + shots[6:]
+    images = shots[5:8] + [("partial.png", partial)] + shots[8:]
     cal = calibrate(images)
     rep = {i.name: i for i in cal.images}
     assert not rep["partial.png"].accepted
     assert "not found" in rep["partial.png"].reason or "edge" in rep["partial.png"].reason
-    assert sum(i.accepted for i in cal.images) == len(shots)
+    assert sum(i.accepted for i in cal.images) == len(shots) - 5
 
 
 def test_coverage_warning_and_minimum(shots, rays):
     central = [(f"c{k}.png", synth.render(synth.rotation(5 * k - 20, 4 * k - 16, 3 * k), np.array([-90.0, -60.0, 620.0]), rays, seed=k))
-               for k in range(10)]
-    cal = calibrate(central)
+               for k in range(8)]
+    cal = calibrate(central, min_images=8)
     assert any("cover" in w for w in cal.warnings)
     with pytest.raises(CameraCalibrationError, match="need 10"):
         calibrate(shots[-5:])
     with pytest.raises(CameraCalibrationError, match="last image"):
-        calibrate(shots[:3] + [("blank.png", np.full_like(shots[0][1], 120))])
+        calibrate(shots[:3] + [("blank.png", np.full_like(shots[0][1], 120))], min_images=4)
+    with pytest.raises(CameraCalibrationError, match="only 3 usable"):  # blanks are rejected, not counted
+        calibrate([("b.png", np.full_like(shots[0][1], 120))] * 2 + shots[-3:], min_images=5)

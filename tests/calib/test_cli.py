@@ -83,13 +83,11 @@ def test_bench_command(capsys):
     assert rc == 0 and "vs Table III" in out
 
 
-def test_camera_command(tmp_path, capsys):
+def test_camera_command(tmp_path, capsys, shots):
     import cv2
-    import synth
 
-    rays = synth.pixel_rays()
-    for k, (R, t) in enumerate(synth.poses()[-11:]):
-        cv2.imwrite(str(tmp_path / f"im{k:02d}.png"), synth.render(R, t, rays, seed=k))
+    for name, img in shots[-11:]:
+        cv2.imwrite(str(tmp_path / name), img)
     out_file = tmp_path / "camera.yaml"
     rc, out, _ = _run(["calibrate", "camera", "--images", str(tmp_path), "--out", str(out_file)], capsys)
     assert rc == 0 and "11 of 11 images used" in out and out_file.exists()
