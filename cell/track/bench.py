@@ -145,6 +145,29 @@ def format_table(r: dict[str, Any]) -> str:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if getattr(args, "loop", False):
+        from cell.track.loopsim import run_loop
+
+        out = {pol: run_loop(pol, seconds=args.seconds, belt_mm_s=args.belt,
+                             rate_per_s=args.rate, seed=args.seed).as_dict()
+               for pol in ("intercept", "baseline")}
+        b = out["baseline"]["succeeded"]
+        out["ratio"] = round(out["intercept"]["succeeded"] / b, 3) if b else None
+        if args.json:
+            print(json.dumps(out))
+        else:
+            print(f"closed loop, {args.seconds:g} s virtual, belt {args.belt:g} mm/s, "
+                  f"{args.rate:g} objects/s, seed {args.seed} (kinematic robot, not cell/sim)")
+            print(f"{'policy':<10}{'objects':>8}{'tried':>7}{'ok':>6}{'per hour':>10}"
+                  f"{'ok/tried':>10}{'err mm':>8}  failures")
+            for pol in ("intercept", "baseline"):
+                d = out[pol]
+                rate = "-" if d["success_rate"] is None else f"{100 * d['success_rate']:.1f} %"
+                print(f"{pol:<10}{d['objects']:>8}{d['attempted']:>7}{d['succeeded']:>6}"
+                      f"{d['picks_per_hour']:>10.0f}{rate:>10}{d['max_err_mm']:>8.2f}  "
+                      f"{d['failed']}")
+            print(f"intercept / baseline successful picks: {out['ratio']}")
+        return 0
     r = run(args.targets, args.calls, args.repeat)
     print(json.dumps(r) if args.json else format_table(r))
     return 0

@@ -180,7 +180,8 @@ def run_loop(policy: str = "intercept", seconds: float = 120.0, rate_per_s: floa
             state, entered = "approach", now
         elif state == "approach":
             assert plan is not None
-            why = pol.should_abandon(plan, now, belt)
+            # the reference checks its reach line only when it takes an object (in choose)
+            why = pol.should_abandon(plan, now, belt) if plan.stream else None
             if why:
                 res.failed[why] = res.failed.get(why, 0) + 1
                 table.mark_missed(plan.target_id, why, now)

@@ -40,7 +40,9 @@ class TrackParams:
     approach_height_mm: float = 60.0  # above the pick point for the approach move
     lift_height_mm: float = 80.0
     # robot timing the scheduler assumes
-    command_lead_s: float = 0.010  # the robot reaches a streamed target this much later
+    # streamed targets lead the object by this plus v/2a (the trailing of a robot that plans
+    # to rest at each new target): the command latency of the robot link
+    command_lead_s: float = 0.002
     settle_s: float = 0.020  # allowance after the approach move before descent
     travel_speed_pct: float = 100.0
     approach_speed_pct: float = 60.0
@@ -84,8 +86,16 @@ class RecipeView:
         return self.suction_dwell_s if self.tool == "suction" else self.close_dwell_s
 
     @classmethod
-    def from_config(cls, r: Any, pick_height_mm: float = 15.0) -> "RecipeView":
-        """From a ``cell.config.Recipe`` (duck-typed: category, labels, tool, ... *_ms)."""
+    def from_config(cls, r: Any, pick_height_mm: float | None = None,
+                    gripper_height_mm: float = 15.0,
+                    suction_height_mm: float = 8.0) -> "RecipeView":
+        """From a ``cell.config.Recipe`` (duck-typed: category, labels, tool, ... *_ms).
+
+        The tool point's height above the belt is not in the recipe (no depth sensing): the
+        fingertips must go well below an object's top, the cup must meet the top of a flat
+        object within its bellows travel, hence different defaults per tool."""
+        if pick_height_mm is None:
+            pick_height_mm = suction_height_mm if r.tool == "suction" else gripper_height_mm
         return cls(
             name=r.category, labels=frozenset(r.labels), tool=r.tool, bin=r.bin,
             priority=int(r.priority), speed_scale=float(r.speed_scale), enabled=bool(r.enabled),
@@ -120,6 +130,12 @@ class BeltFrame:
     Ke: float = 200.0 / 1024.0
     L1: float = 790.0
     L2: float = 750.0
+
+    @classmethod
+    def from_calib(cls, result: Any) -> "BeltFrame":
+        """From a ``cell.calib.solve.CalibResult`` (duck-typed: T_BR, theta, Ke, L1, L2)."""
+        return cls(T_BR=np.array(result.T_BR, dtype=float), theta=float(result.theta),
+                   Ke=float(result.Ke), L1=float(result.L1), L2=float(result.L2))
 
     def T_CB(self, delta_e_mm: float) -> np.ndarray:
         """Paper eq. 22: camera board frame → belt frame after the belt moved ``delta_e_mm``."""
@@ -157,6 +173,10 @@ class ToolGeometry:
     max_margin: float = 0.10  # opening at most width × (1 + 10 %)
     min_clearance_mm: float = 0.0  # opening at least width + this (0: the paper's 10 % rule only)
     close_axis_deg: float = 0.0  # finger closing direction in the gripper tool frame
+    # Eq. 28 read as a homogeneous matrix puts the offset in the *flange* frame:
+    # tool = flange + R(r)·offset.  True: the offset is in the rotated tool frame,
+    # tool = flange + R(r + rotation)·offset (how cell/sim/grasp.py applies it today).
+    offset_in_tool_frame: bool = False
     r_limit_deg: float = 180.0  # flange yaw range the scheduler may command
 
     @classmethod

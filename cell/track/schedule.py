@@ -142,6 +142,9 @@ class _PolicyBase:
         self.move_time = default_move_time() if move_time is None else move_time
         self.in_workspace = default_workspace() if in_workspace is None else in_workspace
         self.rejects: dict[str, int] = {}  # why candidates were passed over (cumulative)
+        lim = getattr(self.move_time, "limits", None)
+        self.accel = float(getattr(self.move_time, "a_max", None)
+                           or getattr(lim, "a_max", None) or 50000.0)
 
     def _reject(self, why: str) -> None:
         self.rejects[why] = self.rejects.get(why, 0) + 1
@@ -155,6 +158,11 @@ class _PolicyBase:
             t.reason = why  # so the table's "passed" record says why it was left
             self._reject(why)
         return choice
+
+    def _lead_ns(self, v: float) -> int:
+        # a robot re-planning to rest at each streamed target trails a moving one by about
+        # its stopping distance, v²/2a, i.e. v/2a in time; plus the command latency
+        return int((self.params.command_lead_s + abs(v) / (2.0 * self.accel)) * 1e9)
 
     def _flange_at(self, plan: PickPlan, at_ns: int, belt: BeltTracker | None,
                    dz: float = 0.0) -> tuple[float, float, float, float]:
@@ -182,7 +190,7 @@ class _PolicyBase:
             t_grasp_end_ns=t_i + int(choice.dwell_s * 1e9), deadline_ns=dl,
             intercept=(x, y, z), flange=flange, approach=approach, wait_s=wait_s, bx0=t.bx0,
             by=t.by, pick_dz=choice.pick_height_mm, r_deg=r, offset=offset, s_ref=s_now,
-            v_mm_s=v, lead_ns=int(p.command_lead_s * 1e9), belt_map=self.map, stream=stream,
+            v_mm_s=v, lead_ns=self._lead_ns(v), belt_map=self.map, stream=stream,
             halt_after_close=halt, reasons=reasons,
         )
 
@@ -203,6 +211,9 @@ class InterceptPolicy(_PolicyBase):
     def choose(self, now_ns: int, robot: Any, targets: Iterable[Target], belt: BeltTracker,
                exclude: Iterable[int] = ()) -> PickPlan | None:
         p = self.params
+        if not belt.ready or belt.stale(now_ns):
+            self._reject("belt_stale")  # no encoder: nowhere to aim
+            return None
         s_now = belt.position_at(now_ns)
         v = belt.velocity
         up = p.upstream_mm + p.upstream_margin_mm
@@ -417,6 +428,9 @@ class BaselinePolicy(_PolicyBase):
     def choose(self, now_ns: int, robot: Any, targets: Iterable[Target], belt: BeltTracker,
                exclude: Iterable[int] = ()) -> PickPlan | None:
         if not self.tick_ok(now_ns):
+            return None
+        if not belt.ready or belt.stale(now_ns):
+            self._reject("belt_stale")
             return None
         p = self.params
         s_now = belt.position_at(now_ns)

@@ -110,10 +110,14 @@ def gripper_yaw(axis_deg: float, r_now: float, tools: ToolGeometry) -> float:
 
 def tool_offset(tool: str, r_deg: float, tools: ToolGeometry) -> tuple[float, float, float]:
     """Tool point minus flange point in the robot frame for flange yaw ``r_deg``."""
-    ox, oy, oz = tools.suction_offset_mm if tool == SUCTION else tools.gripper_offset_mm
+    if tool == SUCTION:
+        (ox, oy, oz), rot = tools.suction_offset_mm, tools.suction_rotation_deg
+    else:
+        (ox, oy, oz), rot = tools.gripper_offset_mm, tools.gripper_rotation_deg
     if ox == 0.0 and oy == 0.0:
         return 0.0, 0.0, oz
-    c, s = math.cos(math.radians(r_deg)), math.sin(math.radians(r_deg))
+    a = r_deg + rot if tools.offset_in_tool_frame else r_deg
+    c, s = math.cos(math.radians(a)), math.sin(math.radians(a))
     return c * ox - s * oy, s * ox + c * oy, oz
 
 
@@ -135,5 +139,6 @@ def suction_yaw(x: float, y: float, z: float, r_now: float, tools: ToolGeometry,
         if in_workspace(fx, fy, fz):
             return r_now
     ox, oy, _ = tools.suction_offset_mm
-    r = math.degrees(math.atan2(y, x) - math.atan2(oy, ox)) if (x or y) else 0.0
+    rot = tools.suction_rotation_deg if tools.offset_in_tool_frame else 0.0
+    r = math.degrees(math.atan2(y, x) - math.atan2(oy, ox)) - rot if (x or y) else 0.0
     return wrap180(r)

@@ -258,3 +258,14 @@ def test_baseline_fifo_waits_for_upstream_and_abandons(bmap, params, book, ws):
 def test_make_policy_rejects_unknown(bmap, params, book):
     with pytest.raises(ValueError):
         make_policy("greedy", params, book, bmap, in_workspace=lambda *a: True)
+
+
+def test_no_plan_without_a_fresh_encoder(bmap, params, book, ws):
+    now = T0 + 2_000_000_000
+    belt = belt_until(now)
+    tab = TargetTable(params, bmap)
+    place(tab, belt, 1000.0, 0.0, now)
+    pol = InterceptPolicy(params, book, bmap, in_workspace=ws)
+    assert pol.choose(now, HOME, tab, belt) is not None
+    late = now + params.stale_ns + 1
+    assert pol.choose(late, HOME, tab, belt) is None and pol.rejects["belt_stale"] == 1

@@ -108,3 +108,15 @@ def test_suction_yaw_moves_the_flange_inwards_when_needed():
     fx, fy, _, _ = flange_for("suction", x, y, z, r, tg)
     assert math.hypot(fx, fy) == pytest.approx(380.0 - 157.0)
     assert suction_yaw(x, y, z, 10.0, tg, in_workspace=lambda x, y, z: True) == 10.0
+
+
+def test_offset_in_tool_frame_option():
+    # the simulator rotates the cup offset by r + 30°: the same target, other flange
+    tg = ToolGeometry(offset_in_tool_frame=True)
+    fx, fy, fz, _ = flange_for("suction", 100.0, -50.0, -950.0, 0.0, tg)
+    a = math.radians(30.0)
+    assert (fx + 157.0 * math.cos(a), fy + 157.0 * math.sin(a), fz - 20.0) == pytest.approx(
+        (100.0, -50.0, -950.0))
+    r = suction_yaw(380.0, 0.0, -950.0, 180.0, tg, in_workspace=lambda x, y, z: False)
+    fx, fy, _, _ = flange_for("suction", 380.0, 0.0, -950.0, r, tg)
+    assert math.hypot(fx, fy) == pytest.approx(380.0 - 157.0)
