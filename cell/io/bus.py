@@ -46,6 +46,7 @@ class BusStats:
     exceptions: int = 0
     connects: int = 0
     connect_failures: int = 0
+    handler_errors: int = 0
 
 
 Job = Callable[[ModbusLink], None]
@@ -146,7 +147,7 @@ class Bus:
                     timeouts = 0
                     silent.clear()
                     self._fails.pop(poll.unit, None)
-                poll.on_reply(reply)
+                self._call(poll.on_reply, reply)
                 if reply.kind == ReplyKind.CONNECTION:
                     lost = True
                     self.last_error = reply.error
@@ -178,6 +179,14 @@ class Bus:
         due.sort(key=lambda p: p.next_due_ns)
         return fast + due[: self.spec.slow_per_turn]
 
+    def _call(self, fn: Callable, arg: object) -> None:  # type: ignore[type-arg]
+        """A device bug must not kill the bus loop (every device on it would go stale)."""
+        try:
+            fn(arg)
+        except Exception as exc:  # noqa: BLE001 - counted and shown, loop goes on
+            self.stats.handler_errors += 1
+            self.last_error = f"device handler failed: {type(exc).__name__}: {exc}"[:160]
+
     def _back_off(self, unit: int, now: int) -> None:
         """A silent unit is retried less and less often (up to dead_retry_max_s), so one dead
         slave cannot eat the line: each retry costs a whole timeout."""
@@ -195,7 +204,7 @@ class Bus:
         """Run queued jobs; True if the connection was lost meanwhile."""
         while self._jobs:
             job = self._jobs.popleft()
-            job(self.link)
+            self._call(job, self.link)
             self.stats.writes += 1
             if not self.link.connected:
                 return True

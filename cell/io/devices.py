@@ -80,7 +80,8 @@ class ModbusDevice:
         self._written: dict[tuple[int, str], int] = {}
         self._queued = False
         self._retry_at_ns = 0  # after a failed write, wait before trying again
-        self.write_error = ""
+        self.write_error = ""  # last write that got no answer (informational)
+        self.write_refused = ""  # last write answered by an exception: ERROR until a write succeeds
         bus.add_on_connect(self._on_connect)
 
     # -- subclass hooks ------------------------------------------------------------------
@@ -137,6 +138,8 @@ class ModbusDevice:
         if age > self.stale_ns:
             why = next((b.last_problem for b in blocks if b.last_problem), "") or self.bus.last_error
             return Health.STALE, f"no fresh sample for {age / 1e6:.0f} ms" + (f": {why}" if why else ""), t
+        if self.write_refused:
+            return Health.ERROR, self.write_refused, t
         if self.write_error:
             return Health.OK, self.write_error, t
         return Health.OK, "", t
@@ -168,7 +171,7 @@ class ModbusDevice:
             reply = link.write(unit, reg.address, reg.encode_raw(raw))
             if reply.ok:
                 self._written[(unit, role)] = raw
-                self.write_error = ""
+                self.write_error = self.write_refused = ""
             else:
                 self.write_error = f"write {role} failed: {reply.error}"
                 self._written.pop((unit, role), None)
@@ -176,6 +179,7 @@ class ModbusDevice:
                 if reply.kind == ReplyKind.EXCEPTION:
                     # a refused write is not retried every scan; the error stays visible
                     self._written[(unit, role)] = raw
+                    self.write_refused = f"write {role}=0x{raw & 0xFFFF:04X} refused: {reply.error} by unit {unit}"
                 return
 
     def _has_command(self) -> bool:
@@ -199,6 +203,8 @@ class ModbusDevice:
             reply = link.write(self.unit, reg.address, reg.encode_raw(raw))
             if not reply.ok:
                 self.write_error = f"setup {role} failed: {reply.error}"
+                if reply.kind == ReplyKind.EXCEPTION:
+                    self.write_refused = f"setup {role} refused: {reply.error} by unit {self.unit}"
                 return
 
 

@@ -118,9 +118,12 @@ class ModbusLink:
             pass
 
     def read(self, unit: int, table: str, address: int, count: int) -> Reply:
-        if table == "input":
-            return self._do(self.client.read_input_registers, address, unit, count=count)
-        return self._do(self.client.read_holding_registers, address, unit, count=count)
+        fn = self.client.read_input_registers if table == "input" else self.client.read_holding_registers
+        r = self._do(fn, address, unit, count=count)
+        if r.ok and len(r.regs) != count:
+            return Reply(ReplyKind.TIMEOUT, r.t_ns, error=f"bad answer: {len(r.regs)} registers for {count}",
+                         rtt_ns=r.rtt_ns)
+        return r
 
     def write(self, unit: int, address: int, values: Sequence[int]) -> Reply:
         if len(values) == 1:

@@ -111,7 +111,9 @@ def _cmd_read(args: argparse.Namespace) -> int:
 def register_bench(bench_sub: Any) -> None:
     p = bench_sub.add_parser("modbus", help="encoder sample rate over Modbus TCP loopback and RTU (pty)")
     p.add_argument("--seconds", type=float, default=3.0, help="per case")
-    p.add_argument("--baud", type=int, default=38400, help="RTU wire-time emulation on the pty")
+    p.add_argument("--baud", type=int, default=38400, help="RTU line speed (emulated on the pty)")
+    p.add_argument("--no-wire-time", action="store_true",
+                   help="do not emulate the wire time on the pty (software overhead only)")
     p.add_argument("--no-rtu", action="store_true")
     p.add_argument("--inproc", action="store_true",
                    help="run the simulated peers in this process (default: a separate process)")
@@ -194,11 +196,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         plant = Plant()
         plant.write("conveyor", "setpoint", 20.8)
         plant.write("conveyor", "command", "run_forward")
-        handle = serve_devices(plant, rtu=not args.no_rtu, baud=args.baud)
+        handle = serve_devices(plant, rtu=not args.no_rtu, baud=0 if args.no_wire_time else args.baud)
         where = handle.describe()
     else:
         cmd = [sys.executable, "-m", "cell.sim.modbus_server", "--json", "--speed-pct", "20.8",
-               "--baud", str(args.baud)] + (["--no-rtu"] if args.no_rtu else [])
+               "--baud", str(0 if args.no_wire_time else args.baud)] + (["--no-rtu"] if args.no_rtu else [])
         proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         where = json.loads(proc.stdout.readline())  # type: ignore[union-attr]
     cases: list[BenchCase] = []
@@ -222,7 +224,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             except subprocess.TimeoutExpired:
                 proc.kill()
     info = {"server": "in-process" if args.inproc else "separate process",
-            "rtu_wire_time": f"{args.baud} baud, 10 bits/byte, emulated by the pty cable" if args.baud else "none",
+            "rtu_wire_time": "none (raw pty)" if args.no_wire_time else
+            f"{args.baud} baud, 10 bits/byte, emulated by the pty cable",
             "goal_tcp_hz": 500}
     if args.json:
         print(json.dumps({"bench": "modbus", **info, "cases": [c.__dict__ for c in cases]}))

@@ -184,3 +184,23 @@ def test_whole_line_silent_then_back(peers, rig) -> None:
     peers.freeze(None, on=False)
     assert wait_until(lambda: all_ok(rig))
     assert rig.buses[0].stats.timeouts > 0
+
+
+def test_refused_write_is_a_named_error(plant, peers, rig_factory, tmp_path) -> None:
+    # a profile that allows 150 % where the drive accepts at most 100 %
+    (tmp_path / "vfd-loose.yaml").write_text(
+        "name: vfd-loose\nkind: conveyor\nregisters:\n"
+        "  command: {address: 0x2000, access: w, values: {run_forward: 0x12, run_reverse: 0x22, stop: 1}}\n"
+        "  setpoint: {address: 0x2001, access: rw, scale: 0.01, max: 150}\n"
+        "  fault: {address: 0x2101}\n")
+    from cell.io.devices import DeviceSpec
+    r = rig_factory([DeviceSpec("conveyor", "conveyor", tcp_bus(peers), 6, str(tmp_path / "vfd-loose.yaml"),
+                                poll_s=0.02)])
+    conv = r["conveyor"]
+    assert wait_until(lambda: conv.snapshot().health == Health.OK)
+    conv.apply(ConveyorOut(run=True, speed_pct=150.0))
+    assert wait_until(lambda: conv.snapshot().health == Health.ERROR)
+    assert "ILLEGAL_VALUE (0x03)" in conv.snapshot().error and "setpoint" in conv.snapshot().error
+    assert plant.state().drive_cmd == "stop"  # the command did not go after a refused setpoint
+    conv.apply(ConveyorOut(run=True, speed_pct=50.0))
+    assert wait_until(lambda: conv.snapshot().health == Health.OK and plant.state().drive_cmd == "run_forward")
