@@ -1,0 +1,114 @@
+"""``TrackingPlanner``: this package behind the controller's ``Planner`` protocol.
+
+``cell.control.Planner`` wants ``observe / next_job / finished / set_recipes / target_count``;
+``cell.runtime.build_planner`` imports ``cell.planner.TrackingPlanner(cfg, calibration)``, which
+can be ``from cell.track.planner import TrackingPlanner``.  Everything is filled from the
+validated configuration and the calibration result; pure like the rest of the package.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+from cell.image import Event, InputImage
+from cell.track.movetime import TrapezoidMoveTime
+from cell.track.params import (
+    BeltFrame, RecipeView, ToolGeometry, TrackParams, window_from_frame,
+)
+from cell.track.schedule import PickPlan, pick_job_kwargs
+from cell.track.tracking import Tracking
+
+# results after which the object may still be on the belt, untouched: worth another try
+_RETRYABLE = ("empty_grasp", "no_vacuum", "out_of_window", "timeout")
+
+
+def params_from_config(cfg: Any, frame: BeltFrame, **overrides: Any) -> TrackParams:
+    """TrackParams from ``cell.config.Config`` and the calibrated belt frame."""
+    up, down = window_from_frame(frame)
+    rb = cfg.robot
+    # approach from the travel height: safe_z above the belt plane, less the tool's height
+    approach = max(20.0, rb.safe_z_mm - rb.belt_z_mm - 15.0)
+    kw: dict[str, Any] = dict(
+        upstream_mm=up, downstream_mm=down, duplicate_radius_mm=cfg.policy.duplicate_mm,
+        max_targets=cfg.policy.max_targets, unknown_action=cfg.policy.unknown,
+        reject_bin=cfg.policy.reject_bin or "", min_confidence=cfg.vision.min_confidence,
+        approach_height_mm=approach, travel_speed_pct=rb.travel_speed_pct,
+        approach_speed_pct=rb.approach_speed_pct,
+        stale_ns=int(cfg.devices["encoder"].stale_ms * 1e6) if "encoder" in cfg.devices
+        else 500_000_000,
+    )
+    kw.update(overrides)
+    return TrackParams(**kw)
+
+
+def workspace_from_config(cfg: Any) -> Any:
+    """The driver's workspace rules (cell.kin) with the configured limits, fast front."""
+    from cell.kin.delta import DeltaGeometry
+    from cell.kin.workspace import Workspace
+    from cell.track.reach import FastWorkspace
+
+    w, k = cfg.robot.workspace, cfg.robot.kinematics
+    geo = DeltaGeometry(base_radius=k.base_radius_mm, platform_radius=k.platform_radius_mm,
+                        upper_arm=k.upper_arm_mm, lower_arm=k.lower_arm_mm,
+                        arm_angles_deg=tuple(k.arm_angles_deg))
+    return FastWorkspace(Workspace(z_floor=w.z_min_mm, z_ceiling=w.z_max_mm,
+                                   xy_radius=w.radius_mm, frame_half=w.frame_half_mm,
+                                   frame_rotation_deg=w.frame_rotation_deg, geometry=geo))
+
+
+class TrackingPlanner:
+    def __init__(self, cfg: Any, calibration: Any, *, policy: str | None = None,
+                 tools: ToolGeometry | None = None, **param_overrides: Any) -> None:
+        self.cfg = cfg
+        frame = calibration if isinstance(calibration, BeltFrame) else \
+            BeltFrame.from_calib(calibration)
+        self.params = params_from_config(cfg, frame, **param_overrides)
+        self.tracking = Tracking(
+            frame, self.params, [RecipeView.from_config(r) for r in cfg.recipes],
+            policy=policy or cfg.policy.name,
+            tools=tools or ToolGeometry.from_config(cfg.tools),
+            move_time=TrapezoidMoveTime(cfg.robot.max_speed_mm_s, cfg.robot.max_accel_mm_s2),
+            in_workspace=workspace_from_config(cfg))
+        self.plan: PickPlan | None = None  # the pick running now
+        self.retries = int(cfg.policy.retries)
+
+    # -- Planner protocol ----------------------------------------------------------------
+    def observe(self, inp: InputImage, now_ns: int) -> tuple[Event, ...]:
+        trk = self.tracking
+        trk.step(now_ns, inp.encoder, inp.detections)
+        return tuple(trk.gone_events())
+
+    def next_job(self, inp: InputImage, now_ns: int) -> Any:
+        from cell.fsm.pick_machine import PickJob
+
+        trk = self.tracking
+        plan = trk.policy.choose(now_ns, inp.robot, trk.table, trk.belt)
+        if plan is None:
+            return None
+        bin_ = self.cfg.bins.get(plan.choice.bin)
+        if bin_ is None:  # a recipe or reject bin the cell does not have: do not pick it
+            trk.table.mark_missed(plan.target_id, f"no bin {plan.choice.bin!r}", now_ns)
+            return None
+        trk.table.assign(plan.target_id)
+        self.plan = plan
+        return PickJob(bin_xyz=tuple(bin_.at), **pick_job_kwargs(
+            plan, trk.belt, travel_z=self.cfg.robot.safe_z_mm))
+
+    def finished(self, outcome: Any, now_ns: int) -> None:
+        table = self.tracking.table
+        tid = outcome.target_id
+        result = getattr(outcome.result, "value", outcome.result)
+        t = table.get(tid)
+        if result == "ok":
+            table.mark_picked(tid, now_ns)
+        elif t is not None and result in _RETRYABLE and t.attempts <= self.retries:
+            table.release(tid, str(result))  # back in the queue while it is in the window
+        else:
+            table.mark_missed(tid, str(result), now_ns)
+        if self.plan is not None and self.plan.target_id == tid:
+            self.plan = None
+
+    def set_recipes(self, recipes: tuple[Any, ...]) -> None:
+        self.tracking.set_recipes([RecipeView.from_config(r) for r in recipes])
+
+    def target_count(self) -> int:
+        return len(self.tracking.table)

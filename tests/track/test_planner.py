@@ -1,0 +1,62 @@
+import math
+
+import pytest
+
+from cell.image import EncoderIn, Health, InputImage, RobotIn
+from cell.track.bench import nominal_frame
+from cell.track.params import window_from_frame
+
+from .conftest import KE, det
+
+config = pytest.importorskip("cell.config")
+pm = pytest.importorskip("cell.fsm.pick_machine")
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    try:
+        return config.load_config()
+    except Exception as e:  # the lead's cell.yaml is work in progress
+        pytest.skip(f"cell.yaml does not load: {e}")
+
+
+def test_tracking_planner_end_to_end(cfg):
+    from cell.track.planner import TrackingPlanner
+
+    frame = nominal_frame()
+    pl = TrackingPlanner(cfg, frame)
+    up, down = window_from_frame(frame)
+    assert (pl.params.upstream_mm, pl.params.downstream_mm) == pytest.approx((up, down))
+    recipe = next(r for r in cfg.recipes if r.tool == "gripper")
+    label = sorted(recipe.labels)[0]
+    t0 = 1_000_000_000
+    v = 104.0
+    robot = RobotIn(x=0.0, y=0.0, z=-790.0, health=Health.OK, powered=True)
+    job = None
+    c, s = math.cos(frame.theta), math.sin(frame.theta)
+    for i in range(1200):  # 12 s, 10 ms scans
+        now = t0 + i * 10_000_000
+        enc = EncoderIn(count=v * i * 0.01 / KE, t_ns=now, health=Health.OK)
+        dets = (det(t0 + 5_000_000, 0.0, 0.0, label=label),) if i == 10 else ()
+        pl.observe(InputImage(encoder=enc, robot=robot, detections=dets), now)
+        job = pl.next_job(InputImage(encoder=enc, robot=robot), now)
+        if job is not None:
+            break
+    assert job is not None and isinstance(job, pm.PickJob)
+    assert job.category == recipe.category and job.bin_xyz == tuple(cfg.bins[recipe.bin].at)
+    assert job.travel_z == cfg.robot.safe_z_mm and job.force_n == recipe.force_n
+    assert pl.target_count() == 1
+    # the object entered the window: it is tracked at the belt's speed
+    x1, y1 = job.track(now)
+    x2, y2 = job.track(now + 1_000_000_000)
+    assert math.hypot(x2 - x1, y2 - y1) == pytest.approx(v, rel=0.01)
+    # a failed grasp goes back to the queue once (retries: 1), then it is missed
+    out = pm.PickOutcome(job.target_id, job.category, job.tool, pm.PickResult.EMPTY_GRASP,
+                         "nothing", now, now)
+    pl.finished(out, now)
+    assert pl.tracking.table.get(job.target_id).state == "queued"
+    pl.tracking.table.assign(job.target_id)
+    pl.finished(out, now)
+    assert pl.target_count() == 0
+    (ev,) = pl.observe(InputImage(encoder=EncoderIn(count=0, t_ns=now, health=Health.OK)), now)
+    assert ev.name == "target.gone" and ev.as_dict()["reason"] == "empty_grasp"
