@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     y = sub.add_parser("yolo", help="train the tiny YOLOv8-layout model and export ONNX")
     y.add_argument("--scenario", action="append", default=None)
     y.add_argument("--minutes", type=float, default=20.0, help="training time budget (CPU)")
-    y.add_argument("--frames", type=int, default=1500, help="rendered training frames")
+    y.add_argument("--frames", type=int, default=1200, help="rendered training frames")
     y.add_argument("--size", type=int, default=320, help="network input (square)")
     y.add_argument("--threads", type=int, default=2)
     y.add_argument("--out", default="")
@@ -118,10 +118,233 @@ def main(argv: list[str] | None = None) -> int:
     return int(args.func(args))
 
 
-def train_yolo(args: argparse.Namespace) -> int:
-    from tools_yolo import train  # type: ignore[import-not-found]  # noqa: F401
+# -- tiny YOLOv8-layout detector ----------------------------------------------------------------
+# Labels in model order (the metadata ``names``); distractors are background.
+YOLO_LABELS = ("plastic_bottle", "glass_bottle", "metal_can", "carton", "bag", "fruit", "other")
 
-    raise SystemExit("yolo training not built yet")
+
+def outline_box(feed, obj) -> tuple[float, float, float, float] | None:
+    """The pixel box of an object's visible outline (its top, as the camera sees it)."""
+    from cell.sim.objects import footprint
+
+    o = next((w for w in feed.world.objects if w.oid == obj.oid), None)
+    if o is None:
+        return None
+    fp = footprint(o, obj.x_mm, obj.y_mm, 24)
+    z = o.base_z + 0.8 * o.height
+    pts = np.concatenate([np.column_stack([fp, np.full(len(fp), z)]),
+                          np.column_stack([fp, np.full(len(fp), o.base_z)])])
+    uv = feed.model.project(pts)
+    x1, y1 = uv.min(0)
+    x2, y2 = uv.max(0)
+    return float(x1), float(y1), float(x2), float(y2)
+
+
+def render_set(scenarios: list[str], frames: int, size: int, seed0: int = 500,
+               step: int = 4) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Letterboxed training images (N, size, size, 3) and per image boxes (k, 5: cls x1 y1 x2 y2)."""
+    from cell.vision.detect_onnx import letterbox
+    from cell.vision.simfeed import SimFeed
+
+    imgs, targets = [], []
+    per = max(1, frames // (len(scenarios) * 2))
+    for si, sc in enumerate(scenarios):
+        for rep in range(2):
+            feed = SimFeed(sc, seed=seed0 + 31 * si + rep, preroll_s=3.0)
+            n = 0
+            i = 0
+            while n < per:
+                fr = feed.frame(i * step / feed.fps)
+                i += 1
+                boxes = []
+                for t in fr.truth:
+                    if t.label not in YOLO_LABELS:
+                        continue
+                    b = outline_box(feed, t)
+                    if b is None:
+                        continue
+                    boxes.append((YOLO_LABELS.index(t.label), *b))
+                if not boxes and n % 4:
+                    continue  # keep some empty frames, not many
+                im, lb = letterbox(fr.image, (size, size))
+                bx = np.array(boxes, np.float32).reshape(-1, 5)
+                if len(bx):
+                    bx[:, 1:] = bx[:, 1:] * lb.scale + np.array([lb.pad_x, lb.pad_y] * 2)
+                    bx[:, 1:] = bx[:, 1:].clip(0, size)
+                    keep = ((bx[:, 3] - bx[:, 1]) > 4) & ((bx[:, 4] - bx[:, 2]) > 4)
+                    bx = bx[keep]
+                imgs.append(im)
+                targets.append(bx)
+                n += 1
+            print(f"  rendered {sc} seed {seed0 + 31 * si + rep}: {n} frames", flush=True)
+    return np.stack(imgs), targets
+
+
+def build_model(nc: int):
+    import torch
+    from torch import nn
+
+    def cbr(ci, co, s=1, k=3):
+        return nn.Sequential(nn.Conv2d(ci, co, k, s, k // 2, bias=False), nn.BatchNorm2d(co),
+                             nn.SiLU(inplace=True))
+
+    class Tiny(nn.Module):
+        """Stride-8 anchor-free head over a small U-shaped backbone; v8 output layout."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.s1 = nn.Sequential(cbr(3, 16, 2), cbr(16, 24, 2))  # /4
+            self.s2 = nn.Sequential(cbr(24, 48, 2), cbr(48, 48))  # /8
+            self.s3 = nn.Sequential(cbr(48, 64, 2), cbr(64, 64))  # /16
+            self.s4 = nn.Sequential(cbr(64, 96, 2), cbr(96, 96), cbr(96, 96))  # /32
+            self.up4 = cbr(96 + 64, 64)
+            self.up3 = cbr(64 + 48, 40)
+            self.head = nn.Sequential(cbr(40, 40), nn.Conv2d(40, 4 + nc, 1))
+            self.nc = nc
+            self.decode = False
+
+        def forward(self, x):
+            f1 = self.s1(x)
+            f2 = self.s2(f1)
+            f3 = self.s3(f2)
+            f4 = self.s4(f3)
+            u = nn.functional.interpolate(f4, scale_factor=2.0, mode="nearest")
+            u = self.up4(torch.cat([u, f3], 1))
+            u = nn.functional.interpolate(u, scale_factor=2.0, mode="nearest")
+            u = self.up3(torch.cat([u, f2], 1))
+            out = self.head(u)  # (B, 4 + nc, H/8, W/8)
+            if not self.decode:
+                return out
+            b, _, h, w = out.shape
+            ys = (torch.arange(h, dtype=out.dtype) + 0.5) * 8.0
+            xs = (torch.arange(w, dtype=out.dtype) + 0.5) * 8.0
+            gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+            d = nn.functional.softplus(out[:, :4]) * 16.0  # l, t, r, b distances (px)
+            x1, y1 = gx - d[:, 0], gy - d[:, 1]
+            x2, y2 = gx + d[:, 2], gy + d[:, 3]
+            box = torch.stack([(x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1], 1)
+            cls = torch.sigmoid(out[:, 4:])
+            return torch.cat([box, cls], 1).reshape(b, 4 + self.nc, h * w)
+
+    return Tiny()
+
+
+def yolo_targets(bx: np.ndarray, h: int, w: int, nc: int, stride: int = 8):
+    """Centre sampling: cells within 1.5 cells of an object's centre and inside its box."""
+    cls = np.zeros((nc, h, w), np.float32)
+    reg = np.zeros((4, h, w), np.float32)
+    pos = np.zeros((h, w), bool)
+    area = np.full((h, w), np.inf, np.float32)
+    ys = (np.arange(h) + 0.5) * stride
+    xs = (np.arange(w) + 0.5) * stride
+    for c, x1, y1, x2, y2 in bx:
+        cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
+        r = 1.5 * stride
+        jx = np.nonzero((np.abs(xs - cx) <= r) & (xs > x1) & (xs < x2))[0]
+        jy = np.nonzero((np.abs(ys - cy) <= r) & (ys > y1) & (ys < y2))[0]
+        a = (x2 - x1) * (y2 - y1)
+        for iy in jy:
+            for ix in jx:
+                if a < area[iy, ix]:  # smaller object wins a shared cell
+                    area[iy, ix] = a
+                    pos[iy, ix] = True
+                    cls[:, iy, ix] = 0
+                    cls[int(c), iy, ix] = 1.0
+                    gx, gy = xs[ix], ys[iy]
+                    reg[:, iy, ix] = (gx - x1, gy - y1, x2 - gx, y2 - gy)
+    return cls, reg, pos
+
+
+def train_yolo(args: argparse.Namespace) -> int:
+    import torch
+    from torch import nn
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    t_start = time.monotonic()
+    size, nc = args.size, len(YOLO_LABELS)
+    print("rendering training frames …", flush=True)
+    imgs, targets = render_set(args.scenario, args.frames, size)
+    g = size // 8
+    T = [yolo_targets(b, g, g, nc) for b in targets]
+    cls_t = torch.from_numpy(np.stack([t[0] for t in T]))
+    reg_t = torch.from_numpy(np.stack([t[1] for t in T]))
+    pos_t = torch.from_numpy(np.stack([t[2] for t in T]))
+    X = torch.from_numpy(imgs[..., ::-1].copy()).permute(0, 3, 1, 2).contiguous()  # RGB uint8
+    print(f"{len(X)} frames, {int(pos_t.sum())} positive cells, "
+          f"{time.monotonic() - t_start:.0f} s", flush=True)
+    model = build_model(nc)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=1e-4)
+    budget = args.minutes * 60.0 - (time.monotonic() - t_start) - 60.0
+    bs = 16
+    step = 0
+    t0 = time.monotonic()
+    est_steps = None
+    model.train()
+    while True:
+        el = time.monotonic() - t0
+        if el > budget:
+            break
+        idx = torch.randint(0, len(X), (bs,))
+        x = X[idx].float() / 255.0
+        ct, rt, pt = cls_t[idx], reg_t[idx], pos_t[idx]
+        if torch.rand(1).item() < 0.5:  # flips: the scene has no handedness the model needs
+            x, ct, pt = x.flip(3), ct.flip(3), pt.flip(2)
+            rt = rt.flip(3)[:, [2, 1, 0, 3]]
+        if torch.rand(1).item() < 0.5:
+            x, ct, pt = x.flip(2), ct.flip(2), pt.flip(1)
+            rt = rt.flip(2)[:, [0, 3, 2, 1]]
+        x = (x * (0.8 + 0.4 * torch.rand(bs, 1, 1, 1))).clamp(0, 1)
+        out = model(x)
+        logits = out[:, 4:]
+        # Focal-style BCE on every cell; box L1 + IoU on positives.
+        p = torch.sigmoid(logits)
+        bce = nn.functional.binary_cross_entropy_with_logits(logits, ct, reduction="none")
+        w = (ct - p).abs().pow(2.0)
+        n_pos = pt.sum().clamp(min=1)
+        l_cls = (bce * w).sum() / n_pos
+        d = nn.functional.softplus(out[:, :4]) * 16.0
+        l_box = torch.tensor(0.0)
+        if bool(pt.any()):
+            dp4, dt4 = d.permute(0, 2, 3, 1)[pt], rt.permute(0, 2, 3, 1)[pt]
+            iw = torch.min(dp4[:, 0], dt4[:, 0]) + torch.min(dp4[:, 2], dt4[:, 2])
+            ih = torch.min(dp4[:, 1], dt4[:, 1]) + torch.min(dp4[:, 3], dt4[:, 3])
+            inter = iw.clamp(min=0) * ih.clamp(min=0)
+            ap = (dp4[:, 0] + dp4[:, 2]) * (dp4[:, 1] + dp4[:, 3])
+            at = (dt4[:, 0] + dt4[:, 2]) * (dt4[:, 1] + dt4[:, 3])
+            iou = inter / (ap + at - inter + 1e-6)
+            l_box = (1 - iou).mean() * 2.0 + nn.functional.smooth_l1_loss(dp4, dt4) * 0.05
+        loss = l_cls + l_box
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        step += 1
+        if est_steps is None and step == 20:
+            est_steps = int(budget / ((time.monotonic() - t0) / 20))
+            print(f"about {est_steps} steps in the budget", flush=True)
+        if est_steps:  # cosine decay over the estimated number of steps
+            for gr in opt.param_groups:
+                gr["lr"] = 3e-3 * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, step / est_steps))))
+        if step % 50 == 0:
+            print(f"step {step}  loss {loss.item():.3f} (cls {l_cls.item():.3f} box "
+                  f"{float(l_box):.3f})  {time.monotonic() - t0:.0f} s", flush=True)
+    model.eval()
+    model.decode = True
+    out = Path(args.out or MODELS / "sim-yolo.onnx")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(model, (torch.zeros(1, 3, size, size),), str(out), dynamo=False,
+                      input_names=["images"], output_names=["output0"], opset_version=17)
+    import onnx
+
+    m = onnx.load(str(out))
+    for k, v in (("names", repr(dict(enumerate(YOLO_LABELS)))), ("stride", "8"),
+                 ("imgsz", f"[{size}, {size}]"), ("description", "cell tiny YOLOv8-layout, sim")):
+        prop = m.metadata_props.add()
+        prop.key, prop.value = k, v
+    onnx.save(m, str(out))
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) after {step} steps, "
+          f"{(time.monotonic() - t_start) / 60:.1f} min")
+    return 0
 
 
 if __name__ == "__main__":

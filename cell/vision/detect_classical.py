@@ -43,13 +43,13 @@ class ClassicalConfig:
     bg_every: int = 8  # frames between samples (25 × 8 frames ≈ 13 s of belt at 15 fps)
     bg_min_samples: int = 5
     split_touching: bool = True
-    split_solidity: float = 0.88  # below this a blob is tried as several objects
+    split_solidity: float = 0.94  # below this a blob is tried as several objects
     split_depth_px: float = 8.0  # concavity depth that may be a contact between objects
     split_max_ratio: float = 2.5  # cut length / (sum of the two depths), at most
     split_min_part_px: int = 2200  # every part of a cut must be object-sized …
     split_min_width_px: float = 36.0  # … and object-wide (a bottle's neck is not)
     k: int = 7
-    model: str = ""  # path to a learnt feature model (.npz); "" = shipped default
+    model: str = ""  # learnt feature model (.npz); "" = the shipped one, "none" = no model
     # Learnt classes that are not targets (leaves, scraps, belt stains): never reported.
     ignore: tuple[str, ...] = ("distractor",)
 
@@ -76,7 +76,7 @@ class ClassicalDetector:
         self.mu = np.zeros(0, np.float32)
         self.sd = np.ones(0, np.float32)
         path = cfg.model or (str(DEFAULT_MODEL) if DEFAULT_MODEL.exists() else "")
-        if path:
+        if path and path != "none":
             self.load(path)
 
     # -- model -------------------------------------------------------------------

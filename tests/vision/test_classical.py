@@ -1,0 +1,103 @@
+"""Classical detector: segmentation, rotated-rect geometry, touching objects, features."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from cell.vision.detect_classical import ClassicalConfig, ClassicalDetector
+from cell.vision.detector import from_min_area_rect
+
+BELT = (70, 72, 68)
+
+
+def belt(noise: float = 3.0, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = np.empty((600, 800, 3), np.uint8)
+    img[:] = BELT
+    n = rng.normal(0, noise, (600, 800, 1))
+    return np.clip(img + n, 0, 255).astype(np.uint8)
+
+
+def rect(img, centre, size, angle, colour):
+    pts = cv2.boxPoints((centre, size, angle))
+    cv2.fillConvexPoly(img, np.round(pts).astype(np.int32), colour, cv2.LINE_AA)
+
+
+def detector(**kw) -> ClassicalDetector:
+    return ClassicalDetector(ClassicalConfig(model="none", **kw))
+
+
+def test_rotated_rect_geometry():
+    img = belt()
+    rect(img, (300, 250), (160, 70), 30.0, (40, 170, 240))  # long edge at 30°
+    dets = detector().detect(img)
+    assert len(dets) == 1
+    d = dets[0]
+    assert (d.cx, d.cy) == pytest.approx((300, 250), abs=1.0)
+    assert d.width_px == pytest.approx(70, abs=3) and d.length_px == pytest.approx(160, abs=3)
+    # The short edge (grasp axis) is perpendicular to the long one: 30° + 90° → -60°.
+    assert d.angle_deg == pytest.approx(-60.0, abs=2.0)
+    assert d.label == "other"  # no model learnt
+
+
+def test_min_area_rect_conventions():
+    d = from_min_area_rect(((0.0, 0.0), (10.0, 40.0), 0.0), "x", 1.0, 0)
+    assert d.angle_deg == 0.0 and d.width_px == 10.0  # short edge along u
+    c = d.corners()
+    assert np.ptp(c[:, 0]) == pytest.approx(10.0) and np.ptp(c[:, 1]) == pytest.approx(40.0)
+
+
+def test_touching_objects_are_split_but_a_bottle_is_not():
+    img = belt()
+    # Two cans side by side at different angles, pressed together: a V-notch each side.
+    rect(img, (200, 300), (70, 130), 15.0, (190, 190, 200))
+    rect(img, (272, 300), (70, 130), -15.0, (40, 40, 190))
+    # A bottle: body and a narrow neck (its shoulders are concave too).
+    body = cv2.boxPoints(((550, 300), (150, 75), 0.0))
+    neck = cv2.boxPoints(((650, 300), (50, 30), 0.0))
+    for p in (body, neck):
+        cv2.fillConvexPoly(img, np.round(p).astype(np.int32), (200, 170, 120), cv2.LINE_AA)
+    dets = sorted(detector().detect(img), key=lambda d: d.cx)
+    assert len(dets) == 3, [(round(d.cx), round(d.cy)) for d in dets]
+    assert dets[0].cx == pytest.approx(200, abs=6) and dets[1].cx == pytest.approx(272, abs=6)
+    assert dets[2].length_px == pytest.approx(200, abs=6)
+
+
+def test_dark_object_on_belt_and_lighting_gradient():
+    img = belt()
+    # Lens shading: the corners are darker; the background model must not flag them.
+    u, v = np.meshgrid(np.arange(800), np.arange(600))
+    r2 = ((u - 400) ** 2 + (v - 300) ** 2) / (400**2 + 300**2)
+    det = detector()
+    frames = []
+    for i in range(60):
+        f = belt(seed=i)
+        f = (f * (1 - 0.22 * r2)[:, :, None]).astype(np.uint8)
+        x = 100 + 8 * i  # a dark bag moving along the belt
+        cv2.ellipse(f, (x, 300), (60, 45), 0, 0, 360, (45, 45, 45), -1)
+        frames.append(f)
+        dets = det.detect(f)
+    assert len(dets) == 1 and dets[0].cx == pytest.approx(100 + 8 * 59, abs=3)
+
+
+def test_feature_model_fit_save_load(tmp_path):
+    det = detector()
+    X, Y = [], []
+    for i in range(6):
+        img = belt(seed=i)
+        rect(img, (200 + 10 * i, 300), (60, 120), 10.0 * i, (40, 170, 240))
+        cv2.circle(img, (550, 300 + 5 * i), 40, (30, 60, 220), -1)
+        for c, f in det.extract(img):
+            X.append(f)
+            Y.append("carton" if cv2.contourArea(c) > 6000 else "fruit")
+    det.fit(np.array(X), Y)
+    path = tmp_path / "m.npz"
+    det.save(path)
+    det2 = ClassicalDetector(ClassicalConfig(model=str(path)))
+    img = belt(seed=42)
+    rect(img, (300, 200), (65, 125), 45.0, (40, 170, 240))
+    cv2.circle(img, (600, 400), 38, (30, 60, 220), -1)
+    got = sorted((round(d.cx), d.label) for d in det2.detect(img))
+    assert [g[1] for g in got] == ["carton", "fruit"]
+    assert all(d.confidence > 0.5 for d in det2.detect(img))
