@@ -42,7 +42,16 @@ class PlantToolCommand:
         self.plant = plant
 
     def snapshot(self) -> ToolCommand:
-        s = self.plant.state()
+        # the plant's live state under its lock (state() deep-copies everything: too slow per step)
+        lock, s = getattr(self.plant, "_lock", None), getattr(self.plant, "_s", None)
+        if lock is None or s is None:
+            s = self.plant.state()
+            lock = None
+        if lock is not None:
+            with lock:
+                return ToolCommand(gripper_mode=s.gripper_mode, gripper_target_mm=s.gripper_target_mm,
+                                   gripper_force_n=s.gripper_force_n,
+                                   gripper_push_limit_mm=s.gripper_push_limit_mm, valve_on=s.valve_on)
         return ToolCommand(gripper_mode=s.gripper_mode, gripper_target_mm=s.gripper_target_mm,
                            gripper_force_n=s.gripper_force_n,
                            gripper_push_limit_mm=s.gripper_push_limit_mm, valve_on=s.valve_on)

@@ -49,6 +49,7 @@ class Renderer:
         self._tiles: dict[int, np.ndarray] = {}
         self._row_profile = self._make_row_profile()
         self._sprites: dict[int, np.ndarray] = {}
+        self._warp_cache: dict[int, tuple] = {}
         self._board_key = None
         self._board_sprite: tuple[int, int, np.ndarray] | None = None
         h, w = self.spec.height, self.spec.width
@@ -104,34 +105,45 @@ class Renderer:
         grain = cv2.GaussianBlur(grain, (0, 0), 0.8)
         img = self._row_profile[:, None, :] + grain[:, :, None]
         if self.scenario.clutter > 0:
-            pad = 160  # stains of the neighbouring tiles reach in: no seams
-            wgt = np.zeros((self.Ht, TILE + 2 * pad), np.float32)
-            tint = np.zeros((self.Ht, TILE + 2 * pad, 3), np.float32)
+            # stains are smooth: draw and blur them at 1/4 scale, neighbours' stains included
+            q, pad = 4, 160
+            hq, wq = -(-self.Ht // q), (TILE + 2 * pad) // q
+            wgt = np.zeros((hq, wq), np.float32)
+            tint = np.zeros((hq, wq, 3), np.float32)
             for kk in (k - 1, k, k + 1):
                 for cx, cy, ax, ay, ang, strength, col in self._stains(kk):
                     x = cx - k * TILE + pad
                     if -ax - 40 < x < TILE + 2 * pad + ax + 40:
-                        m = np.zeros_like(wgt)
-                        cv2.ellipse(m, (int(x), int(cy)), (int(ax), int(ay)), ang, 0, 360, strength, -1)
-                        wgt += m
-                        tint += m[:, :, None] * np.array(col, np.float32)
-            wgt = cv2.GaussianBlur(wgt, (0, 0), 8)
-            tint = cv2.GaussianBlur(tint, (0, 0), 8)
+                        ctr, axes = (int(x / q), int(cy / q)), (max(1, int(ax / q)), max(1, int(ay / q)))
+                        cv2.ellipse(wgt, ctr, axes, ang, 0, 360, strength, -1)
+                        cv2.ellipse(tint, ctr, axes, ang, 0, 360, tuple(float(c) * strength for c in col), -1)
+            wgt = cv2.GaussianBlur(wgt, (0, 0), 2.0)
+            tint = cv2.GaussianBlur(tint, (0, 0), 2.0)
             col = tint / np.maximum(wgt, 1e-3)[:, :, None]
-            a = np.clip(wgt, 0, 1)[:, pad:pad + TILE, None] * (0.35 + 0.4 * self.scenario.clutter)
-            img = img * (1 - a) + col[:, pad:pad + TILE] * a
+            a = np.clip(wgt, 0, 1) * (0.35 + 0.4 * self.scenario.clutter)
+            big = (TILE + 2 * pad, hq * q)
+            a = cv2.resize(a, big, interpolation=cv2.INTER_LINEAR)[:self.Ht, pad:pad + TILE, None]
+            col = cv2.resize(col, big, interpolation=cv2.INTER_LINEAR)[:self.Ht, pad:pad + TILE]
+            img = img * (1 - a) + col * a
         t = np.clip(img, 0, 255).astype(np.uint8)
-        if len(self._tiles) > 8:
-            for old in sorted(self._tiles)[:-6]:
+        if len(self._tiles) > 8:  # keep the tiles nearest the one in use (the belt moves on)
+            for old in sorted(self._tiles, key=lambda kk: -abs(kk - k))[:-6]:
                 del self._tiles[old]
         self._tiles[k] = t
         return t
 
     def _belt(self, c0: int) -> np.ndarray:
-        k0, k1 = c0 // TILE, (c0 + self.Wt - 1) // TILE
-        strip = np.concatenate([self._tile(k) for k in range(k0, k1 + 1)], 1)
-        off = c0 - k0 * TILE
-        return np.ascontiguousarray(strip[:, off:off + self.Wt])
+        """The belt texture under the window starting at absolute column c0 (a reused buffer)."""
+        if getattr(self, "_tex", None) is None:
+            self._tex = np.empty((self.Ht, self.Wt, 3), np.uint8)
+        tex = self._tex
+        col = 0
+        while col < self.Wt:
+            k, off = divmod(c0 + col, TILE)
+            n = min(TILE - off, self.Wt - col)
+            tex[:, col:col + n] = self._tile(k)[:, off:off + n]
+            col += n
+        return tex
 
     # -- objects -----------------------------------------------------------------------------
     def sprite(self, obj: WasteObject) -> np.ndarray:
@@ -142,24 +154,43 @@ class Renderer:
             self._sprites[obj.oid] = sp
         return sp
 
-    def _blit(self, tex: np.ndarray, sp: np.ndarray, M: np.ndarray) -> None:
+    def _warped(self, obj: WasteObject, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The sprite rotated and scaled for this object (cached: on the belt only the translation
+        changes from frame to frame), with its origin offset and 3-channel inverse alpha."""
+        key = (obj.oid, obj.yaw, obj.base_z)
+        hit = self._warp_cache.get(obj.oid)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        sp = self.sprite(obj)
         h, w = sp.shape[:2]
-        corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], float) @ M.T
-        x0, y0 = np.floor(corners.min(0)).astype(int) - 1
-        x1, y1 = np.ceil(corners.max(0)).astype(int) + 1
-        x0, y0 = max(x0, 0), max(y0, 0)
-        x1, y1 = min(x1, tex.shape[1]), min(y1, tex.shape[0])
-        if x1 <= x0 or y1 <= y0:
-            return
-        Mr = M.copy()
-        Mr[0, 2] -= x0
-        Mr[1, 2] -= y0
-        warped = cv2.warpAffine(sp, Mr, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
+        A = M[:, :2]
+        corners = np.array([[0, 0], [w, 0], [0, h], [w, h]], float) @ A.T
+        lo = np.floor(corners.min(0)).astype(int) - 1
+        hi = np.ceil(corners.max(0)).astype(int) + 1
+        Mr = np.zeros((2, 3))
+        Mr[:, :2] = A
+        Mr[:, 2] = -lo
+        warped = cv2.warpAffine(sp, Mr, (int(hi[0] - lo[0]), int(hi[1] - lo[1])), flags=cv2.INTER_LINEAR,
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
-        roi = tex[y0:y1, x0:x1]
         inv = 255 - warped[:, :, 3]
-        roi[:] = cv2.add(cv2.multiply(roi, cv2.merge([inv, inv, inv]), scale=1 / 255.0),
-                         warped[:, :, :3])
+        val = (np.ascontiguousarray(warped[:, :, :3]), cv2.merge([inv, inv, inv]), lo)
+        self._warp_cache[obj.oid] = (key, val)
+        return val
+
+    def _blit(self, tex: np.ndarray, obj: WasteObject, M: np.ndarray) -> None:
+        """Composite the object at the affine M's translation, rounded to the texture grid
+        (≤ 0.25 texture px ≈ 0.13 mm of placement error)."""
+        rgb, inv3, lo = self._warped(obj, M)
+        x0 = int(round(M[0, 2])) + int(lo[0])
+        y0 = int(round(M[1, 2])) + int(lo[1])
+        h, w = rgb.shape[:2]
+        xa, ya = max(x0, 0), max(y0, 0)
+        xb, yb = min(x0 + w, tex.shape[1]), min(y0 + h, tex.shape[0])
+        if xb <= xa or yb <= ya:
+            return
+        roi = tex[ya:yb, xa:xb]
+        sl = (slice(ya - y0, yb - y0), slice(xa - x0, xb - x0))
+        roi[:] = cv2.add(cv2.multiply(roi, inv3[sl], scale=1 / 255.0), rgb[sl])
 
     def _place(self, obj: WasteObject, c0: int) -> np.ndarray:
         """Affine sprite → texture for an object on the belt (with parallax about the nadir)."""
@@ -210,14 +241,15 @@ class Renderer:
         objs = [o for o in world.objects if o.state == "belt" and lo <= o.bx <= hi]
         objs.sort(key=lambda o: (not o.distractor, o.base_z, o.oid))
         for o in objs:
-            self._blit(tex, self.sprite(o), self._place(o, c0))
+            self._blit(tex, o, self._place(o, c0))
         alive = {o.oid for o in world.objects}
         if len(self._sprites) > 4 * len(alive) + 16:
             self._sprites = {k: v for k, v in self._sprites.items() if k in alive}
+            self._warp_cache = {k: v for k, v in self._warp_cache.items() if k in alive}
         off = np.float32((self.xmin - travel) / s - c0)
         out = cv2.remap(tex, self.mx0 + off, self.my0, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         # motion blur: the belt moves about along +u during the exposure
-        blur_px = abs(world.belt.speed_mm_s) * self.spec.exposure_ms / 1000.0 * self.spec.fx / self.nadir[2]
+        blur_px = abs(world.belt_speed_mm_s) * self.spec.exposure_ms / 1000.0 * self.spec.fx / self.nadir[2]
         if blur_px >= 1.5:
             out = cv2.blur(out, (int(round(blur_px)), 1))
         out = cv2.multiply(out, self.gain3, scale=self.gain_scale)

@@ -117,9 +117,18 @@ class World:
         if spawn:
             self._refill()
 
+    @property
+    def belt_speed_mm_s(self) -> float:
+        """True belt speed now (the plant's belt names it ``belt_speed_mm_s``)."""
+        b = self.belt
+        return b.speed_mm_s if hasattr(b, "speed_mm_s") else b.belt_speed_mm_s
+
     # -- time --------------------------------------------------------------------------------
     def advance(self, t_ns: int) -> None:
-        """Step the world to ``t_ns`` (sub-stepping finely while the tool is busy)."""
+        """Step the world to ``t_ns`` (sub-stepping finely while the tool is busy).
+
+        The tool commands are read once per call: they change between scans, not inside one."""
+        cmd = self.tool_cmd.snapshot() if hasattr(self.tool_cmd, "snapshot") else self.tool_cmd
         while self.t_ns < t_ns:
             busy = self.tool_pose is not None and (self.tool.active() or self._tool_near_objects())
             limit = t_ns
@@ -133,11 +142,10 @@ class World:
                 self.belt.advance(limit)  # the drive integrates its own ramps: take its travel
                 self.travel = self.belt.belt_mm - self._belt_mm0
             else:
-                self.travel += self.belt.speed_mm_s * dt
+                self.travel += self.belt_speed_mm_s * dt
             self.t_ns = limit
             if self.tool_pose is not None:
                 self._tcp = tuple(self.tool_pose.tcp(self.t_ns))
-                cmd = self.tool_cmd.snapshot() if hasattr(self.tool_cmd, "snapshot") else self.tool_cmd
                 self.tool.step(self, self.t_ns, dt, self._tcp, cmd)
                 if self.sensor_sink is not None:
                     self.sensor_sink(self.tool)

@@ -30,7 +30,7 @@ def scripted_picks(lp: LockstepPlant, seconds: float) -> None:
                 continue
             o = cands[0]
             x, y = w.object_xy(o)
-            lead = w.belt.belt_speed_mm_s * 0.25
+            lead = w.belt_speed_mm_s * 0.25
             p = w.geometry.to_robot(np.array([x + lead, y, o.top_z - 0.5 * o.height]))
             axis_r = o.yaw + 90.0 + w._yaw_r
             plant.write("gripper", "command", "move")
