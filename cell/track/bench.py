@@ -145,6 +145,16 @@ def format_table(r: dict[str, Any]) -> str:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if getattr(args, "loop", False) and getattr(args, "machine", False):
+        from cell.config import load_config
+        from cell.track.loopsim import run_machine_loop
+
+        cfg = load_config()
+        out = {pol: run_machine_loop(cfg, pol, seconds=args.seconds, belt_mm_s=args.belt,
+                                     rate_per_s=args.rate, seed=args.seed)
+               for pol in ("intercept", "baseline")}
+        print(json.dumps(out) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))
+        return 0
     if getattr(args, "loop", False):
         from cell.track.loopsim import run_loop
 

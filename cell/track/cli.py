@@ -24,4 +24,6 @@ def register_bench(bench_sub: Any) -> None:
     p.add_argument("--belt", type=float, default=300.0, help="belt speed mm/s (--loop)")
     p.add_argument("--rate", type=float, default=2.0, help="objects per second (--loop)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--machine", action="store_true",
+                   help="--loop through the controller's PickMachine and TrackingPlanner")
     p.set_defaults(func=cmd_bench)

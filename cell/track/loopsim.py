@@ -258,3 +258,161 @@ def run_loop(policy: str = "intercept", seconds: float = 120.0, rate_per_s: floa
         res.max_err_mm = max(errs)
         res.mean_err_mm = sum(errs) / len(errs)
     return res
+
+
+def run_machine_loop(cfg: Any, policy: str = "intercept", seconds: float = 60.0,
+                     rate_per_s: float = 2.0, belt_mm_s: float = 300.0, seed: int = 1,
+                     scan_ns: int = 2_000_000, fps: float = 15.0, latency_ms: float = 60.0,
+                     **tuning: Any) -> dict[str, Any]:
+    """The same world, driven by the lead's ``PickMachine`` through :class:`TrackingPlanner`.
+
+    Fingers close across the object when the grasp is inside the opening (the simulator's
+    straddle rule: |error along the closing axis| + width/2 <= opening/2 − 1 mm); the cup
+    seals within 15 mm of the object's centre.  Scored by the world's truth.
+    """
+    from cell.fsm.pick_machine import PickMachine, PickTuning, PickState
+    from cell.image import EncoderIn, GripperIn, GripperMode, Health, InputImage, RobotIn, \
+        VacuumIn
+    from cell.track.planner import TrackingPlanner
+
+    rng = random.Random(seed)
+    frame = nominal_frame()
+    bmap = BeltMap(frame)
+    planner = TrackingPlanner(cfg, frame, policy=policy)
+    tools = planner.tracking.policy.tools
+    machine = PickMachine(PickTuning(travel_speed_pct=cfg.robot.travel_speed_pct,
+                                     approach_speed_pct=cfg.robot.approach_speed_pct,
+                                     empty_below_mm=cfg.tools.empty_below_mm, **tuning))
+    labels = sorted({lab for r in cfg.recipes if r.enabled for lab in r.labels})
+    objs: list[list[Any]] = []  # spawn s, by, label, yaw_b (short axis), width, length, state
+    t = 0.0
+    while t < seconds:
+        t += rng.expovariate(rate_per_s)
+        objs.append([t, rng.uniform(-200.0, 200.0), rng.choice(labels), rng.uniform(0, 180),
+                     rng.uniform(40.0, 90.0), rng.uniform(100.0, 200.0), "belt"])
+    robot = _Robot(tuple(cfg.robot.home) + (0.0,))
+    v_ns = belt_mm_s * 1e-9
+    frame_ns = int(1e9 / fps)
+    next_frame = 0
+    pending: list[tuple[int, Detection]] = []
+    held: int | None = None
+    finger = 130.0
+    finger_target = 130.0
+    vac = 0.0
+    closing_seen = False
+    seq = 0
+    stats = {"objects": 0, "attempted": 0, "ok_self": 0, "ok_truth": 0, "results": {}}
+    seen: set[int] = set()
+    now = 0
+    t_end = int(seconds * 1e9)
+
+    def obj_xy(i: int, t_ns: int) -> tuple[float, float, float]:
+        bx = (t_ns - int(objs[i][0] * 1e9)) * v_ns - 300.0
+        return bmap.robot(bx, objs[i][1])
+
+    def nearest(x: float, y: float, t_ns: int) -> tuple[int | None, float, float]:
+        best, bd, ex, ey = None, 1e18, 0.0, 0.0
+        for i, o in enumerate(objs):
+            if o[6] != "belt" or o[0] * 1e9 > t_ns:
+                continue
+            ox, oy, _ = obj_xy(i, t_ns)
+            d = (ox - x) ** 2 + (oy - y) ** 2
+            if d < bd:
+                best, bd, ex, ey = i, d, ox - x, oy - y
+        return best, ex, ey
+
+    while now < t_end:
+        now += scan_ns
+        # camera
+        if now >= next_frame:
+            te = next_frame
+            next_frame += frame_ns
+            for i, o in enumerate(objs):
+                if o[0] * 1e9 > te:
+                    break
+                bx = (te - int(o[0] * 1e9)) * v_ns - 300.0
+                if -150.0 <= bx <= 150.0 and o[6] == "belt":
+                    if i not in seen:
+                        seen.add(i)
+                        stats["objects"] += 1
+                    x, y = bmap.c * bx - bmap.s * o[1], bmap.s * bx + bmap.c * o[1]
+                    pending.append((te + int(latency_ms * 1e6), Detection(
+                        te, o[2], 0.9, 0.0, 0.0, x, y, o[3] + math.degrees(bmap.frame.theta),
+                        o[4], o[5], track_id=i + 1)))
+        ready = tuple(d for ta, d in pending if ta <= now)
+        if ready:
+            pending = [(ta, d) for ta, d in pending if ta > now]
+        pose = robot.pose(now)
+        # tool physics
+        g = machine.gripper
+        if g.mode is GripperMode.CLOSE:
+            if not closing_seen and held is None and machine.job is not None \
+                    and machine.job.tool == "gripper":
+                closing_seen = True
+                i, ex, ey = nearest(pose[0], pose[1], now)
+                finger_target = 0.3
+                if i is not None:
+                    ga = math.radians(pose[3] + tools.gripper_rotation_deg)
+                    ea = ex * math.cos(ga) + ey * math.sin(ga)
+                    ec = -ex * math.sin(ga) + ey * math.cos(ga)
+                    w = objs[i][4]
+                    if abs(ea) + w / 2 <= machine.job.opening_mm / 2 - 1.0 \
+                            and abs(ec) <= 0.35 * objs[i][5]:
+                        held = i
+                        objs[i][6] = "held"
+                        finger_target = w
+        else:
+            closing_seen = False
+            finger_target = g.width_mm if g.mode is GripperMode.OPEN else finger
+            if held is not None and machine.job is not None and machine.job.tool == "gripper" \
+                    and g.mode is GripperMode.OPEN:
+                objs[held][6] = "binned" if machine.current is PickState.RELEASE else "dropped"
+                held = None
+        step = 200.0 * scan_ns * 1e-9
+        finger = finger_target if abs(finger_target - finger) <= step else \
+            finger + math.copysign(step, finger_target - finger)
+        if machine.valve:
+            if held is None and machine.job is not None and machine.job.tool == "suction":
+                ox, oy, oz = tools.suction_offset_mm
+                c, s = math.cos(math.radians(pose[3])), math.sin(math.radians(pose[3]))
+                cx, cy = pose[0] + c * ox - s * oy, pose[1] + s * ox + c * oy
+                i, ex, ey = nearest(cx, cy, now)
+                if i is not None and math.hypot(ex, ey) < 15.0:
+                    held = i
+                    objs[i][6] = "held"
+            target_kpa = -75.0 if held is not None else -2.0
+        else:
+            target_kpa = 0.0
+            if held is not None and machine.job is not None and machine.job.tool == "suction":
+                objs[held][6] = "binned" if machine.current is PickState.RELEASE else "dropped"
+                held = None
+        vac += (target_kpa - vac) * min(1.0, scan_ns * 1e-9 / 0.06)
+        inp = InputImage(
+            encoder=EncoderIn(count=belt_mm_s * now * 1e-9 / KE, t_ns=now, health=Health.OK),
+            robot=RobotIn(x=pose[0], y=pose[1], z=pose[2], r=pose[3], t_ns=now,
+                          moving=not robot.done(now), powered=True, health=Health.OK),
+            gripper=GripperIn(position_mm=finger, moving=abs(finger - finger_target) > 1e-6,
+                              holding=held is not None, t_ns=now, health=Health.OK),
+            vacuum=VacuumIn(valve_on=machine.valve, pressure_kpa=vac, t_ns=now,
+                            health=Health.OK),
+            detections=ready)
+        planner.observe(inp, now)
+        if not machine.busy:
+            job = planner.next_job(inp, now)
+            if job is not None:
+                stats["attempted"] += 1
+                machine.note_refusals(0)
+                machine.start(job, now, seq)
+        for cmd in machine.update(inp, now):
+            seq = cmd.seq
+            robot.move(now, (cmd.x, cmd.y, cmd.z, cmd.r), cmd.speed_pct)
+        if machine.outcome is not None:
+            o = machine.outcome
+            machine.outcome = None
+            r = o.result.value
+            stats["results"][r] = stats["results"].get(r, 0) + 1
+            stats["ok_self"] += r == "ok"
+            planner.finished(o, now)
+    stats["ok_truth"] = sum(1 for o in objs if o[6] == "binned")
+    stats["picks_per_hour"] = round(stats["ok_truth"] * 3600.0 / seconds, 1)
+    return stats

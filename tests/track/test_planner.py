@@ -60,3 +60,13 @@ def test_tracking_planner_end_to_end(cfg):
     assert pl.target_count() == 0
     (ev,) = pl.observe(InputImage(encoder=EncoderIn(count=0, t_ns=now, health=Health.OK)), now)
     assert ev.name == "target.gone" and ev.as_dict()["reason"] == "empty_grasp"
+
+
+def test_closed_loop_through_the_pick_machine(cfg):
+    from cell.track.loopsim import run_machine_loop
+
+    r = run_machine_loop(cfg, "intercept", seconds=15.0, belt_mm_s=300.0, rate_per_s=2.0,
+                         seed=4, reach_tol_mm=1.0)
+    assert r["attempted"] >= 8
+    assert r["ok_truth"] >= 0.9 * r["attempted"]
+    assert abs(r["ok_self"] - r["ok_truth"]) <= 1
