@@ -204,3 +204,33 @@ def test_refused_write_is_a_named_error(plant, peers, rig_factory, tmp_path) -> 
     assert plant.state().drive_cmd == "stop"  # the command did not go after a refused setpoint
     conv.apply(ConveyorOut(run=True, speed_pct=50.0))
     assert wait_until(lambda: conv.snapshot().health == Health.OK and plant.state().drive_cmd == "run_forward")
+
+
+def _spawn_peer(port: int):  # type: ignore[no-untyped-def]
+    import json
+    import subprocess
+    import sys
+    proc = subprocess.Popen([sys.executable, "-m", "cell.sim.modbus_server", "--no-rtu", "--json",
+                             "--port", str(port)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    line = proc.stdout.readline()  # type: ignore[union-attr]
+    host, _, p = json.loads(line)["modbus"].rpartition(":")
+    return proc, host, int(p)
+
+
+def test_peer_process_killed_and_restarted(rig_factory) -> None:
+    from cell.io.modbus import BusSpec
+    proc, host, port = _spawn_peer(0)
+    try:
+        bus = BusSpec(host=host, port=port, timeout_s=0.1, min_turn_s=0.005, backoff_max_s=0.2)
+        rig = rig_factory(reference_specs(bus))
+        assert wait_until(lambda: all_ok(rig), timeout=10)
+        proc.kill()  # SIGKILL: no goodbye
+        proc.wait(5)
+        assert wait_until(lambda: rig["encoder"].snapshot().health == Health.STALE)
+        assert wait_until(lambda: rig.buses[0].stats.connect_failures > 0)
+        proc, _, _ = _spawn_peer(port)
+        assert wait_until(lambda: all_ok(rig), timeout=10)
+        assert rig.buses[0].stats.connects >= 2 and rig.buses[0].stats.handler_errors == 0
+    finally:
+        proc.kill()
+        proc.wait(5)
