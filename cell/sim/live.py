@@ -1,0 +1,349 @@
+"""The live simulator: the simulated cell in real time, reachable only through real sockets.
+
+Two levels:
+
+* :class:`LiveDevices` -- the device peers alone (``cell sim devices``): the Modbus peers
+  (encoder 10, drive 6, gripper 2, vacuum 3; TCP on loopback and RTU over a pty), the robot
+  server, and a real-time loop on ``CLOCK_MONOTONIC`` advancing the plant and the robot model
+  every ``period_ms`` so the belt and the robot move even while no one asks.
+* :class:`LiveSim` -- the whole plant (``cell sim run --scenario NAME``): the lockstep wiring of
+  :class:`~cell.sim.lockstep_world.LockstepPlant` (world belt = the plant's drive, robot model =
+  the world's tool, gripper/valve peer state → grasp physics, sensed finger/vacuum → the peer
+  registers) advanced by the real-time loop to ``time.monotonic_ns()``, plus a
+  :class:`~cell.sim.frame_link.FrameServer` serving the rendered frames (scenario rate and
+  size) with their exposure timestamps once the camera's latency has passed.
+
+Clock: every timestamp is ``time.monotonic_ns()``, the controller's clock too (one host).  The
+peers' servers also advance the plant / robot to "now" on each request, so a driver sample is
+exact to its request time whatever the loop is doing; rendering a frame (~25 ms at 800x600)
+delays only the world's catch-up, never an answer.
+
+Nothing of the truth leaves through the sockets; :meth:`LiveSim.write_truth` writes the truth
+log for benchmarks at exit.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from cell.sim.frame_link import Address, FrameServer, format_address
+from cell.sim.modbus_server import DevicesHandle, serve_devices
+from cell.sim.plant_devices import Plant, PlantParams
+from cell.sim.robot_model import RobotModel, RobotModelParams
+from cell.sim.robot_server import RobotServer
+
+NS = 1_000_000_000
+
+
+# --------------------------------------------------------------------------- addresses
+@dataclass(frozen=True)
+class LiveAddresses:
+    robot: str  # host:port
+    modbus: str  # host:port
+    rtu: str | None = None  # client end of the pty, e.g. /dev/pts/7
+    frames: str | None = None  # host:port or unix:PATH (LiveSim only)
+
+    def as_dict(self) -> dict[str, str | None]:
+        d: dict[str, str | None] = {"robot": self.robot, "modbus": self.modbus, "rtu": self.rtu}
+        if self.frames is not None:
+            d["frames"] = self.frames
+        return d
+
+    def to_json(self) -> str:
+        """One line; for ``cell sim devices --json`` exactly ``{"robot": ..., "modbus": ..., "rtu": ...}``."""
+        return json.dumps(self.as_dict())
+
+
+def _host_port(text: str, what: str) -> tuple[str, int]:
+    host, sep, port = str(text).rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ValueError(f"live simulator address {what}={text!r}: expected host:port")
+    return host, int(port)
+
+
+def live_addresses_from_json(line: str) -> dict:
+    """Parse the simulator's first stdout line (``cell sim devices/run --json``).
+
+    Returns ``{"robot": (host, port), "modbus": (host, port), "rtu": path | None,
+    "frames": (host, port) | path | None, "camera_source": "net:..." | None}`` -- ``robot`` and
+    ``modbus`` go to :class:`cell.live.DriverPlant` (``robot_addr=``, ``modbus_tcp=``),
+    ``camera_source`` to the vision worker's ``open_source``.  ValueError on anything else.
+    """
+    try:
+        d = json.loads(line)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"live simulator line is not JSON: {line!r} ({e})") from None
+    if not isinstance(d, dict) or "robot" not in d or "modbus" not in d:
+        raise ValueError(f"live simulator line lacks robot/modbus addresses: {line!r}")
+    out: dict = {"robot": _host_port(d["robot"], "robot"), "modbus": _host_port(d["modbus"], "modbus"),
+                 "rtu": d.get("rtu") or None, "frames": None, "camera_source": None}
+    fr = d.get("frames")
+    if fr:
+        if fr.startswith("unix:"):
+            out["frames"] = fr[5:]
+        else:
+            out["frames"] = _host_port(fr, "frames")
+        out["camera_source"] = f"net:{fr}"
+    return out
+
+
+# --------------------------------------------------------------------------- the real-time loop
+@dataclass
+class LoopStats:
+    ticks: int = 0
+    overruns: int = 0  # ticks that started a whole period (or more) late
+    max_late_ns: int = 0
+    busy_ns: int = 0  # time spent inside the step
+    started_ns: int = 0
+    errors: int = 0
+    last_error: str = ""
+
+
+class RealTimeLoop:
+    """Calls ``step(now_ns)`` every ``period_ns`` on the monotonic clock, in its own thread.
+
+    A late tick does not try to catch up with the missed ones (the step takes "now" and
+    integrates across the gap); it only counts as an overrun.
+    """
+
+    def __init__(self, step: Callable[[int], None], period_ns: int = 2_000_000, name: str = "sim loop"):
+        self.step = step
+        self.period_ns = int(period_ns)
+        self.stats = LoopStats()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(5.0)
+
+    def busy_pct(self) -> float:
+        """Share of wall time spent in the step since the start."""
+        st = self.stats
+        wall = time.monotonic_ns() - st.started_ns if st.started_ns else 0
+        return round(100.0 * st.busy_ns / wall, 1) if wall > 0 else 0.0
+
+    def _run(self) -> None:
+        st = self.stats
+        nxt = st.started_ns = time.monotonic_ns()
+        while not self._stop.is_set():
+            now = time.monotonic_ns()
+            late = now - nxt
+            if late > st.max_late_ns:
+                st.max_late_ns = late
+            if late >= self.period_ns:
+                st.overruns += 1
+                nxt = now
+            try:
+                self.step(now)
+            except Exception as e:  # keep serving; the error is reported in the stats
+                st.errors += 1
+                st.last_error = f"{type(e).__name__}: {e}"
+            st.ticks += 1
+            st.busy_ns += time.monotonic_ns() - now
+            nxt += self.period_ns
+            wait = nxt - time.monotonic_ns()
+            if wait > 0:
+                time.sleep(wait / NS)  # clock_nanosleep on CLOCK_MONOTONIC
+
+
+# --------------------------------------------------------------------------- devices only
+@dataclass
+class LiveOptions:
+    host: str = "127.0.0.1"
+    robot_port: int = 43000
+    modbus_port: int = 5020
+    rtu: bool = True
+    baud: int = 38400
+    period_ms: float = 2.0
+    seed: int = 0
+    belt_pct: float = 0.0  # start the belt at this drive setpoint (no controller needed)
+    frames: Address = ("127.0.0.1", 43100)
+
+
+class _Servers:
+    """Modbus peers + robot server around a plant and a robot model."""
+
+    def __init__(self, plant: Plant, robot: RobotModel, opt: LiveOptions):
+        self.plant, self.robot, self.opt = plant, robot, opt
+        self.modbus: DevicesHandle | None = None
+        self.robot_server: RobotServer | None = None
+
+    def start(self) -> tuple[str, str, str | None]:
+        o = self.opt
+        self.modbus = serve_devices(self.plant, o.host, o.modbus_port, rtu=o.rtu, baud=o.baud, realtime=True)
+        try:
+            self.robot_server = RobotServer(self.robot, o.host, o.robot_port, realtime=True)
+            rport = self.robot_server.start()
+        except OSError:
+            self.modbus.stop()
+            raise
+        m = self.modbus.tcp_address
+        assert m is not None
+        return f"{o.host}:{rport}", f"{m[0]}:{m[1]}", self.modbus.rtu_path
+
+    def stop(self) -> None:
+        if self.robot_server is not None:
+            self.robot_server.stop()
+        if self.modbus is not None:
+            self.modbus.stop()
+
+
+class LiveDevices:
+    """The reference cell's device peers on loopback, advancing in real time."""
+
+    def __init__(self, opt: LiveOptions | None = None, plant_params: PlantParams | None = None):
+        self.opt = opt or LiveOptions()
+        t0 = time.monotonic_ns()
+        self.plant = Plant(plant_params, t0_ns=t0)
+        self.robot = RobotModel(RobotModelParams(seed=self.opt.seed), t0_ns=t0)
+        if self.opt.belt_pct:
+            self.plant.write("conveyor", "setpoint", self.opt.belt_pct)
+            self.plant.write("conveyor", "command", "run_forward")
+        self._servers = _Servers(self.plant, self.robot, self.opt)
+        self.loop = RealTimeLoop(self._step, int(self.opt.period_ms * 1e6))
+        self.addresses: LiveAddresses | None = None
+
+    def _step(self, now: int) -> None:
+        self.plant.advance(now)
+        self.robot.advance(now)
+
+    @property
+    def modbus(self) -> DevicesHandle | None:
+        return self._servers.modbus
+
+    def start(self) -> LiveAddresses:
+        robot, modbus, rtu = self._servers.start()
+        self.loop.start()
+        self.addresses = LiveAddresses(robot, modbus, rtu)
+        return self.addresses
+
+    def stop(self) -> None:
+        self.loop.stop()
+        self._servers.stop()
+
+    def status(self) -> dict[str, object]:
+        s = self.loop.stats
+        return {"ticks": s.ticks, "overruns": s.overruns, "max_late_ms": round(s.max_late_ns / 1e6, 3),
+                "loop_errors": s.errors, "last_error": s.last_error,
+                "robot_requests": self._servers.robot_server.requests if self._servers.robot_server else 0}
+
+    def __enter__(self) -> "LiveDevices":
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+# --------------------------------------------------------------------------- the whole plant
+@dataclass
+class FrameStats:
+    rendered: int = 0
+    published: int = 0
+    last_exposure_ns: int = 0
+    render_s: list[float] = field(default_factory=list)
+
+
+class LiveSim:
+    """World + plant + robot + servers + frame server, in real time (see the module docstring)."""
+
+    def __init__(self, scenario: str | object, opt: LiveOptions | None = None, render: bool = True,
+                 seed: int | None = None):
+        from cell.sim.lockstep_world import LockstepPlant
+        from cell.sim.scenario import Scenario, by_name
+        self.opt = opt or LiveOptions()
+        self.scenario: Scenario = by_name(scenario) if isinstance(scenario, str) else scenario  # type: ignore[assignment]
+        t0 = self.t0_ns = time.monotonic_ns()
+        self.lp = LockstepPlant.build(self.scenario, seed=seed, render=render, start_belt=False, t0_ns=t0)
+        self.world, self.plant, self.robot = self.lp.world, self.lp.plant, self.lp.robot
+        if self.opt.belt_pct:
+            self.plant.write("conveyor", "setpoint", self.opt.belt_pct)
+            self.plant.write("conveyor", "command", "run_forward")
+        self._servers = _Servers(self.plant, self.robot, self.opt)
+        self.frame_server = FrameServer(self.opt.frames)
+        self.frame_stats = FrameStats()
+        self._world_lock = threading.Lock()  # the loop steps the world; write_truth reads it
+        self.loop = RealTimeLoop(self._step, int(self.opt.period_ms * 1e6))
+        self.addresses: LiveAddresses | None = None
+
+    def _step(self, now: int) -> None:
+        with self._world_lock:
+            n0 = self.world.camera.seq if self.world.camera is not None else 0
+            t = time.perf_counter()
+            self.lp.advance(now)
+            if self.world.camera is not None and self.world.camera.seq != n0:
+                self.frame_stats.rendered += self.world.camera.seq - n0
+                if len(self.frame_stats.render_s) < 10000:
+                    self.frame_stats.render_s.append(time.perf_counter() - t)
+            frames = self.world.poll_frames()
+        for f in frames:  # delivered: their latency (and jitter) has passed on the world clock
+            self.frame_server.publish(f.image, f.t_exposure_ns, f.seq)
+            self.frame_stats.published += 1
+            self.frame_stats.last_exposure_ns = f.t_exposure_ns
+
+    @property
+    def modbus(self) -> DevicesHandle | None:
+        return self._servers.modbus
+
+    def start(self) -> LiveAddresses:
+        robot, modbus, rtu = self._servers.start()
+        try:
+            faddr = self.frame_server.start()
+        except OSError:
+            self._servers.stop()
+            raise
+        # skip the setup time (scenario, renderer) without rendering a burst of stale frames
+        cam = self.world.camera
+        if cam is not None:
+            cam.enabled = False
+        with self._world_lock:
+            self.lp.advance(time.monotonic_ns())
+        if cam is not None:
+            cam.enabled = True
+        self.loop.start()
+        self.addresses = LiveAddresses(robot, modbus, rtu, format_address(faddr))
+        return self.addresses
+
+    def stop(self) -> None:
+        self.loop.stop()
+        self.frame_server.stop()
+        self._servers.stop()
+
+    def write_truth(self, path: str) -> int:
+        """Write the truth log (JSON lines); returns the number of records."""
+        with self._world_lock:
+            self.world.truth.write(path)
+            return len(self.world.truth.records)
+
+    def status(self) -> dict[str, object]:
+        s = self.loop.stats
+        rs = sorted(self.frame_stats.render_s)
+        with self._world_lock:
+            t_s = round((self.world.t_ns - self.t0_ns) / NS, 3)
+            on_belt = sum(1 for o in self.world.objects if o.state == "belt")
+            spawned = sum(1 for r in self.world.truth.records if r.get("kind") == "spawn")
+        return {"ticks": s.ticks, "overruns": s.overruns, "max_late_ms": round(s.max_late_ns / 1e6, 3),
+                "loop_busy_pct": self.loop.busy_pct(),
+                "loop_errors": s.errors, "last_error": s.last_error,
+                "spawned": spawned, "frames_rendered": self.frame_stats.rendered, "frames_published": self.frame_stats.published,
+                "render_ms_p50": round(1e3 * rs[len(rs) // 2], 2) if rs else None,
+                "frame_link": self.frame_server.stats(), "objects_on_belt": on_belt, "sim_t_s": t_s}
+
+    def __enter__(self) -> "LiveSim":
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+__all__ = ["LiveAddresses", "LiveDevices", "LiveOptions", "LiveSim", "LoopStats", "RealTimeLoop",
+           "live_addresses_from_json"]
