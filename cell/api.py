@@ -816,17 +816,51 @@ class RuntimeHandler:
         self._reload_lock = threading.Lock()
         self.last_reload: dict[str, Any] | None = None
         self.last_refusal: dict[str, Any] | None = None
+        self.calibration: dict[str, Any] | None = None  # progress of `cell calibrate guide`
         self._refusals = 0
 
     def on_event(self, ev: Any) -> None:
         """Event-sink handler: remembers the last ``*.refused`` event (a jog outside the
         workspace, a touch out of order ...) so `cell jog` and `cell status` can show it."""
         name = getattr(ev, "name", "")
+        fields = ev.as_dict() if hasattr(ev, "as_dict") else {}
         if name.endswith(".refused"):
             self._refusals += 1
-            fields = ev.as_dict() if hasattr(ev, "as_dict") else {}
             self.last_refusal = {"seq": self._refusals, "what": name.rsplit(".", 1)[0],
                                  "reason": str(fields.get("reason", ""))}
+        elif name.startswith("calib."):
+            self._calib_event(name, fields)
+
+    def _calib_event(self, name: str, f: Mapping[str, Any]) -> None:
+        """Follow the operator's calibration steps for status["calibration"].
+
+        A new dict per event (copy on write): the API threads serialise the old one
+        meanwhile, so it must never change under them.
+        """
+        def pt(v: Any) -> list[float]:
+            return [float(c) for c in v]
+
+        cal = dict(self.calibration or {})
+        if name == "calib.step":
+            if f.get("step") == 1:
+                cal = {"step": 1, "captures": 0, "upstream": {}, "downstream": {}, "result": None}
+            else:
+                cal["step"] = f.get("step")
+        elif name == "calib.capture":
+            cal["captures"] = f.get("n", 0)
+        elif name == "calib.touch":
+            key = "upstream" if f.get("step") == 2 else "downstream"
+            touches = dict(cal.get(key) or {})
+            touches[str(f.get("n"))] = {"robot": pt(f.get("robot", ())), "encoder": f.get("encoder")}
+            cal[key] = touches
+        elif name == "calib.touches":
+            cal["step"] = "done"
+            cal["result"] = {"e0": f.get("e0"), "e1": f.get("e1"), "e2": f.get("e2"),
+                             "upstream": [pt(p) for p in f.get("upstream", ())],
+                             "downstream": [pt(p) for p in f.get("downstream", ())]}
+        elif name == "calib.aborted":
+            cal["step"] = "aborted"
+        self.calibration = cal
 
     def status(self) -> dict[str, Any]:
         st = self.runtime.status()
@@ -835,6 +869,8 @@ class RuntimeHandler:
             extra["recipes_reload"] = self.last_reload
         if self.last_refusal is not None:
             extra["last_refusal"] = self.last_refusal
+        if self.calibration is not None:
+            extra["calibration"] = self.calibration
         return {**st, **extra} if extra else st
 
     def stats(self) -> dict[str, Any]:

@@ -196,6 +196,221 @@ def cmd_jog(args: argparse.Namespace, client: ApiClient) -> int:
     return run_jog(client)
 
 
+# ---------------------------------------------------------------- calibrate guide
+
+STEP_TEXT = {
+    "calibrate_1": ("Step 1 of 3 — camera.  Lay the board flat on the belt under the camera. "
+                    "Type c to capture a photo (move the board between photos for the intrinsics), "
+                    "n when done: the encoder count E0 is taken then, so leave the board where the "
+                    "last photo saw it."),
+    "calibrate_2": ("Step 2 of 3 — upstream line.  Run the belt (in `cell jog`: b, then space) until "
+                    "the board reaches the robot's upstream line; do not touch the board.  Jog the "
+                    "tool tip onto each corner marker and type its number 1–4; then n."),
+    "calibrate_3": ("Step 3 of 3 — downstream line.  Run the belt again until the board reaches the "
+                    "downstream line.  Touch marker 1 (and, better, 2–4 too) and type the numbers; "
+                    "then n to finish."),
+}
+GUIDE_KEYS = "keys: c capture · 1–4 touch marker · n next step · a abort · s status · q quit"
+
+
+def _touch_numbers(cal: Mapping[str, Any], key: str) -> list[int]:
+    touches = cal.get(key)
+    return sorted(int(k) for k in touches) if isinstance(touches, Mapping) else []
+
+
+def _progress(state: str, cal: Mapping[str, Any]) -> str:
+    if state == "calibrate_1":
+        return f"photos captured: {cal.get('captures', 0)}"
+    if state in ("calibrate_2", "calibrate_3"):
+        key = "upstream" if state == "calibrate_2" else "downstream"
+        done = _touch_numbers(cal, key)
+        todo = [n for n in (1, 2, 3, 4) if n not in done]
+        return f"{key} touches done: {done or 'none'}" + (f"; still to touch: {todo}" if todo else "")
+    return ""
+
+
+def upstream_check(cal: Mapping[str, Any]) -> list[str]:
+    """The board-geometry check of the four upstream touches; [] if all is well.
+
+    Run while the board is still at the upstream line, so a bad touch can be redone at once.
+    """
+    import numpy as np
+
+    from cell.calib.board import BoardSpec
+    from cell.calib.checks import check_touches
+    from cell.calib.solve import Touches
+
+    ups = cal.get("upstream") or {}
+    up = np.array([ups[str(n)]["robot"] for n in (1, 2, 3, 4)], dtype=float)
+    m = BoardSpec().marker_points()
+    t = Touches(m, up, m[:0], np.zeros((0, 3)), 0.0, 0.0, 0.0,
+                up_names=[f"touch {i}" for i in (1, 2, 3, 4)])
+    return check_touches(t).messages()
+
+
+def finish_calibration(result: Mapping[str, Any], out_path: Path, method: str,
+                       write: Callable[[str], None]) -> int:
+    """Write the touch log, check and solve it, show the residuals and what to redo."""
+    import numpy as np
+
+    from cell.calib.board import BoardSpec
+    from cell.calib.cli import solve_report
+    from cell.calib.solve import SolveError
+    from cell.calib.touches import TouchLog, write_touch_log
+
+    log = TouchLog(str(out_path), BoardSpec(), float(result["e0"]), float(result["e1"]),
+                   float(result["e2"]), np.array(result["upstream"], dtype=float),
+                   np.array(result["downstream"], dtype=float))
+    write_touch_log(out_path, log)
+    write(f"touch log written to {out_path}")
+    try:
+        checks, _res, rep = solve_report(log, method)
+    except SolveError as e:
+        write(f"cannot solve: {e}\nredo the calibration (`cell calibrate guide`)")
+        return EXIT_REFUSED
+    write(f"result ({rep['method']}): theta {rep['theta_deg']:.3f}°  Ke {rep['Ke']:.6g} mm/count  "
+          f"L1 {rep['L1']:.1f} mm  L2 {rep['L2']:.1f} mm")
+    write("touch residuals:")
+    for name, mm in rep["touch_residuals_mm"].items():
+        write(f"  {name:<20} {mm:7.3f} mm")
+    for w in rep["warnings"]:
+        write(f"warning: {w}")
+    if not checks.ok:
+        write("the touch checks failed: redo the named touch(es) — `cell calibrate guide` again")
+        return EXIT_REFUSED
+    write(f"good.  Store it with: cell calibrate solve {out_path} --write")
+    return EXIT_OK
+
+
+def calibrate_guide(client: ApiClient, inp: Any = None, out: Any = None, *,
+                    touch_log: Path = Path("calibration-touches.yaml"), method: str = "joint",
+                    wait_s: float = 5.0) -> int:
+    """Lead the operator through the three steps against the running cell (line based)."""
+    import time
+
+    inp = inp or sys.stdin
+    out = out or sys.stdout
+
+    def write(text: str) -> None:
+        out.write(text + "\n")
+        out.flush()
+
+    st = client.call("status")
+    state = str(st.get("state"))
+    if state == "idle":
+        before = (st.get("last_refusal") or {}).get("seq")
+        client.call("calibrate", action="begin")
+        deadline = time.monotonic() + wait_s
+        while not state.startswith("calibrate_"):
+            st = client.call("status")
+            state = str(st.get("state"))
+            ref = st.get("last_refusal") or {}
+            if ref.get("seq") != before:
+                write(f"refused: {ref.get('reason')}")
+                return EXIT_REFUSED
+            if time.monotonic() > deadline:
+                write(f"the cell did not enter calibration within {wait_s:g} s (state {state})")
+                return EXIT_REFUSED
+            time.sleep(0.05)
+    elif not state.startswith("calibrate_"):
+        write(f"calibration starts from idle; the cell is {state}"
+              + (" — `cell stop` first" if state == "run" else " — `cell reset` first"))
+        return EXIT_REFUSED
+    shown = ""
+    refusal_seq = (st.get("last_refusal") or {}).get("seq")
+    sent = True
+    while True:
+        # wait for the cell to take the last command (state, progress or a refusal changes)
+        deadline = time.monotonic() + (wait_s if sent else 0.0)
+        sent = False
+        while True:
+            st = client.call("status")
+            state = str(st.get("state"))
+            cal = st.get("calibration") if isinstance(st.get("calibration"), Mapping) else {}
+            ref = st.get("last_refusal") if isinstance(st.get("last_refusal"), Mapping) else {}
+            view = json.dumps([state, cal], sort_keys=True, default=str)
+            if view != shown or ref.get("seq") != refusal_seq or time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        if ref.get("seq") != refusal_seq:
+            refusal_seq = ref.get("seq")
+            write(f"refused: {ref.get('reason')}")
+        if view != shown:
+            old_state = json.loads(shown)[0] if shown else ""
+            shown = view
+            if state != old_state and state in STEP_TEXT:
+                write(STEP_TEXT[state])
+                write(GUIDE_KEYS)
+            if state in STEP_TEXT:
+                write(_progress(state, cal))
+            if state == "calibrate_2" and len(_touch_numbers(cal, "upstream")) == 4:
+                problems = upstream_check(cal)
+                write("upstream touches check: " + ("ok — type n" if not problems else
+                                                    "FAILED (the board must not move; redo):"))
+                for msg in problems:
+                    write(f"  {msg}")
+            if not state.startswith("calibrate_"):
+                if cal.get("step") == "done" and cal.get("result"):
+                    return finish_calibration(cal["result"], touch_log, method, write)
+                if cal.get("step") == "aborted":
+                    write("calibration aborted; the cell is idle")
+                    return EXIT_REFUSED
+                write(f"the cell left calibration (state {state})")
+                return EXIT_REFUSED
+        line = inp.readline()
+        if not line:
+            write("input ended; the cell stays in calibration — resume with `cell calibrate guide`")
+            return EXIT_REFUSED
+        key = line.strip().lower()
+        if key in ("q", "quit"):
+            write("left; the cell stays in calibration — resume with `cell calibrate guide`, "
+                  "or abort with a")
+            return EXIT_REFUSED
+        if key in ("", "s", "status", "?"):
+            write(_progress(state, cal) or state)
+            continue
+        sent = True
+        try:
+            if key in ("c", "capture"):
+                client.call("calibrate", action="capture")
+            elif key in ("1", "2", "3", "4"):
+                client.call("calibrate", action="touch", n=int(key))
+            elif key in ("n", "next"):
+                client.call("calibrate", action="next")
+            elif key in ("a", "abort"):
+                client.call("calibrate", action="abort")
+            else:
+                sent = False
+                write(f"unknown key {key!r}; {GUIDE_KEYS}")
+        except CellRefused as e:
+            write(f"refused: {e}")
+
+
+def cmd_calibrate_guide(args: argparse.Namespace, client: ApiClient) -> int:
+    return calibrate_guide(client, touch_log=Path(args.out), method=args.method)
+
+
+def register_calibrate_guide(csub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add `guide` to the `cell calibrate` subcommands (owned by cell.calib.cli)."""
+    p = csub.add_parser("guide", help="lead the operator through the three steps on the running cell")
+    _common(p)
+    p.add_argument("--out", default="calibration-touches.yaml", help="touch log to write")
+    p.add_argument("--method", choices=("paper", "joint"), default="joint")
+    p.set_defaults(func=_guard(cmd_calibrate_guide), ops_cmd="calibrate guide")
+
+
+def _calibrate_subparsers(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:  # type: ignore[type-arg]
+    # `cell calibrate` belongs to cell.calib.cli; join its subcommands when it is there
+    cal = sub.choices.get("calibrate")
+    if cal is None:
+        cal = sub.add_parser("calibrate", help="HECE-IC calibration")
+        return cal.add_subparsers(dest="calibrate_cmd", metavar="STEP", required=True)
+    for action in cal._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action
+    raise RuntimeError("`cell calibrate` has no subcommands to join")
+
+
 # ---------------------------------------------------------------- wiring
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -227,6 +442,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("jog", help="move the robot, belt, gripper and valve from the keyboard")
     _common(p)
     p.set_defaults(func=_guard(cmd_jog), ops_cmd="jog")
+    register_calibrate_guide(_calibrate_subparsers(sub))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

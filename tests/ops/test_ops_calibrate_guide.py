@@ -1,0 +1,156 @@
+"""`cell calibrate guide` as a real process, driving the real controller (in-process stand-in
+plant) through the three steps; the test plays the operator: it jogs the robot onto the
+markers of a board whose true pose it knows, and types the keys."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from cell.api import attach_ops
+from cell.apiclient import ApiClient
+from cell.calib.board import BoardSpec
+from cell.calib.touches import read_touch_log
+from cell.config import load_config
+from cell.runtime import CellRuntime
+from cell.runtime_cli import SimIOPlant, build_controller
+
+from ops_helpers import REPO, wait_until
+
+OFFSET = np.array([-150.0, -50.0, -950.0])  # true board pose at the upstream line (robot frame)
+
+
+class Lines:
+    def __init__(self, proc: subprocess.Popen[str]):
+        self.proc = proc
+        self.lines: list[str] = []
+        self.lock = threading.Lock()
+        self.thread = threading.Thread(target=self._read, daemon=True)
+        self.thread.start()
+
+    def done(self) -> None:
+        self.thread.join(10)  # the reader ends at EOF, once the process is gone
+        assert self.proc.stdout is not None
+        self.proc.stdout.close()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            with self.lock:
+                self.lines.append(line.rstrip("\n"))
+
+    def text(self) -> str:
+        with self.lock:
+            return "\n".join(self.lines)
+
+    def type(self, key: str) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(key + "\n")
+        self.proc.stdin.flush()
+
+
+def robot_at(cl: ApiClient) -> np.ndarray:
+    r = cl.call("status")["robot"]
+    return np.array([r["x"], r["y"], r["z"]])
+
+
+def jog_to(cl: ApiClient, target: np.ndarray) -> None:
+    for i, axis in enumerate("xyz"):
+        while True:
+            left = target[i] - robot_at(cl)[i]
+            if abs(left) < 1e-9:
+                break
+            step = float(np.clip(left, -100.0, 100.0))
+            goal = robot_at(cl)[i] + step
+            cl.call("jog", axis=axis, delta=step)
+            wait_until(lambda: abs(robot_at(cl)[i] - goal) < 1e-9, what=f"the robot at {axis}={goal}")
+
+
+def run_belt(cl: ApiClient, seconds: float) -> None:
+    cl.call("jog", belt="forward")
+    time.sleep(seconds)
+    cl.call("jog", belt="stop")
+    last = None
+    while last != cl.call("status")["encoder"]:  # until the count stands still
+        last = cl.call("status")["encoder"]
+        time.sleep(0.05)
+
+
+@pytest.fixture
+def live_cell(short_tmp):
+    cfg = load_config(REPO / "cell.yaml")
+    rt = CellRuntime(cfg, SimIOPlant(cfg), build_controller(cfg, None, synthetic=True))
+    old = signal.getsignal(signal.SIGHUP)
+    ops = attach_ops(rt, cfg, socket_path=short_tmp / "c.sock", sighup=False, watch_recipes=False)
+    scan = threading.Thread(target=rt.run, kwargs={"install_signals": False}, daemon=True)
+    scan.start()
+    yield cfg, short_tmp / "c.sock"
+    rt.engine.request_stop()
+    scan.join(20)
+    ops.close()
+    signal.signal(signal.SIGHUP, old)
+
+
+def test_guide_three_steps_with_a_redone_touch(live_cell, short_tmp):
+    cfg, sock = live_cell
+    out = short_tmp / "touches.yaml"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen([sys.executable, "-m", "cell.ops_cli", "calibrate", "guide",
+                             "--socket", str(sock), "--out", str(out)],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, env=env, cwd=short_tmp)
+    g = Lines(proc)
+    markers = BoardSpec().marker_points()
+    try:
+        with ApiClient(sock, timeout=20) as cl:
+            wait_until(lambda: "Step 1 of 3" in g.text() or proc.poll() is not None, what="step 1")
+            assert proc.poll() is None, g.text()
+            g.type("3")  # out of order: the controller refuses, the guide says so
+            wait_until(lambda: "refused: unknown calibration action 'touch:3'" in g.text(),
+                       what="the refusal of a touch in step 1")
+            g.type("c")
+            wait_until(lambda: "photos captured: 1" in g.text(), what="a capture")
+            g.type("n")
+            wait_until(lambda: "Step 2 of 3" in g.text(), what="step 2")
+            run_belt(cl, 0.4)  # camera → upstream line
+            for n in (1, 2, 3, 4):
+                p = OFFSET + markers[n - 1] + (np.array([0.0, 6.0, 0.0]) if n == 3 else 0.0)
+                jog_to(cl, p)
+                g.type(str(n))
+                wait_until(lambda: f"upstream touches done: [{', '.join(map(str, range(1, n + 1)))}]"
+                           in g.text(), what=f"touch {n}")
+            wait_until(lambda: "redo touch 3" in g.text(), what="the live check naming touch 3")
+            jog_to(cl, OFFSET + markers[2])  # redo it properly
+            g.type("3")
+            wait_until(lambda: "upstream touches check: ok" in g.text(), what="the check passing")
+            g.type("n")
+            wait_until(lambda: "Step 3 of 3" in g.text(), what="step 3")
+            e1 = cl.call("status")["encoder"]
+            run_belt(cl, 1.0)  # upstream → downstream line
+            shift = (cl.call("status")["encoder"] - e1) / cfg.belt.counts_per_mm
+            assert shift > 50
+            for n in (1, 2, 3, 4):
+                jog_to(cl, OFFSET + markers[n - 1] + np.array([shift, 0.0, 0.0]))
+                g.type(str(n))
+                wait_until(lambda: f"downstream touches done: [{', '.join(map(str, range(1, n + 1)))}]"
+                           in g.text(), what=f"downstream touch {n}")
+            g.type("n")
+            assert proc.wait(60) == 0, g.text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+        proc.stdin.close()
+        g.done()
+    text = g.text()
+    assert "upstream touches check: FAILED" in text
+    assert "touch residuals:" in text and "good.  Store it with: cell calibrate solve" in text
+    log = read_touch_log(out)
+    np.testing.assert_allclose(log.upstream, OFFSET + markers, atol=1e-6)
+    assert log.e2 > log.e1 > log.e0
