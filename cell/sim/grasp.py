@@ -254,6 +254,20 @@ class ToolPhysics:
                 att.result = "missed_air"
             world.log_attempt(att)
             return
+        # the fingers come down beside the object: something else there (a touching neighbour,
+        # or the object lying on top of this one) stops a finger
+        for side in (-1.0, 1.0):
+            fx, fy = gx + side * (self.opening / 2 + 4.0) * ca, gy + side * (self.opening / 2 + 4.0) * sa
+            other, _, _ = world.object_at(fx, fy, 0.0)
+            if other is not None and other is not obj and other.top_z > gz and not other.distractor:
+                att.result = "collision_neighbour"
+                world.nudge(other, side * ca, side * sa, 1.0, self.rng)
+                world.log_attempt(att)
+                return
+        if world.covered(obj):
+            att.result = "covered"  # another object lies on it: the fingers close on both, neither holds
+            world.log_attempt(att)
+            return
         if depth < min(sp.grip_depth_mm, 0.4 * obj.height):
             att.result = "rim_only"  # fingers close above the body: they slide off the top
             world.log_attempt(att)

@@ -65,7 +65,9 @@ class LockstepPlant:
 
     @classmethod
     def build(cls, scenario: Scenario, seed: int | None = None, render: bool = False,
-              start_belt: bool = True, t0_ns: int = 0) -> "LockstepPlant":
+              start_belt: bool = True, t0_ns: int = 0, spawn: bool = True) -> "LockstepPlant":
+        """Wire robot, plant and world for ``scenario``; ``spawn=False`` gives an empty belt
+        (calibration runs lay the board with ``world.place_board``)."""
         seed = scenario.seed if seed is None else seed
         truth = scenario.truth
         pp = PlantParams(counts_per_mm=truth.counts_per_mm)
@@ -75,7 +77,7 @@ class LockstepPlant:
             plant.write("conveyor", "command", "run_forward")
         robot = RobotModel(RobotModelParams(seed=seed), t0_ns=t0_ns)
         spec = ToolSpec(finger_speed_mm_s=pp.gripper_speed_mm_s, max_opening_mm=pp.gripper_max_mm)
-        world = World(scenario, seed=seed, render=render, tool_spec=spec, t0_ns=t0_ns, belt=plant)
+        world = World(scenario, seed=seed, render=render, tool_spec=spec, t0_ns=t0_ns, belt=plant, spawn=spawn)
         world.attach_tool(RobotPose(robot), PlantToolCommand(plant))  # type: ignore[arg-type]
 
         def feedback(tool: ToolPhysics) -> None:

@@ -51,7 +51,7 @@ CATEGORIES: dict[str, CategorySpec] = {c.label: c for c in (
                  max_force=(60, 80), height_of_width=True,
                  colours=((175, 175, 180), (150, 155, 160), (40, 40, 190), (190, 120, 30))),
     CategorySpec("carton", "carton", (90, 200), (60, 110), (25, 75), (20, 90),
-                 max_force=(80, 100), porous_p=0.25, flat_p=1.0, suction_ok=True, gripper_ok=True,
+                 max_force=(80, 100), porous_p=0.12, flat_p=1.0, suction_ok=True, gripper_ok=True,
                  colours=((235, 235, 235), (80, 150, 210), (60, 60, 170), (200, 200, 120))),
     CategorySpec("bag", "bag", (150, 300), (100, 220), (4, 25), (4, 25), flat_p=0.9,
                  suction_ok=True, gripper_ok=False,

@@ -198,3 +198,21 @@ def test_moving_belt_carries_a_held_object_only_with_the_tool():
     x0 = w.object_xy(obj)[0]
     run(w, 500)
     assert math.isclose(w.object_xy(obj)[0], x0, abs_tol=0.01)  # held: the belt no longer moves it
+
+
+def test_a_touching_neighbour_under_a_finger_makes_the_grasp_fail():
+    w = still_world()
+    obj = put(w, "metal_can", width=66.0, length=115.0, height=65.0, yaw=0.0)
+    put(w, "metal_can", y=70.0, width=66.0, length=115.0, height=65.0, yaw=0.0)  # touching, side by side
+    grip(w, obj, 74.0, 13.0)
+    assert results(w) == ["collision_neighbour"]
+    assert w.tool_sensors().finger_mm < 2.0
+
+
+def test_an_object_with_another_on_top_cannot_be_gripped():
+    w = still_world()
+    low = put(w, "carton", width=90.0, length=180.0, height=40.0, yaw=0.0)
+    top = put(w, "bag", x=1165.0 + 70.0, width=80.0, length=100.0, height=8.0, base_z=32.0)
+    top.under = low.oid
+    grip(w, low, 100.0, 13.0, across=-50.0)
+    assert results(w) == ["covered"]
