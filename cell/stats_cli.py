@@ -121,25 +121,29 @@ def render_figure(conn: Any, since: float | None = None, until: float | None = N
            label="ω_i = G/N (detected)")
     ax.bar([x + 0.2 for x in xs], [100 * (c.success_rate or 0) for c in summ.categories], 0.4,
            label="G / attempted")
-    ax.set_xticks(list(xs), cats, rotation=20)
+    ax.set_xticks(list(xs), cats)
+    plt.setp(ax.get_xticklabels(), rotation=20, ha="right")
     ax.set_ylim(0, 105)
     ax.set_ylabel("%")
     ax.set_title(f"Success by category (ω̄ {_pct(summ.omega_bar).strip()})")
     ax.legend(loc="lower right")
     ax = axes[1]
     span = summ.hours * 3600.0
-    bin_s = 60.0 if span <= 3 * 3600 else 600.0 if span <= 48 * 3600 else 3600.0
+    # about 20 bins over the period, on a round size
+    bin_s = next((b for b in (10.0, 30.0, 60.0, 300.0, 600.0, 1800.0, 3600.0)
+                  if span / b <= 24), 86400.0)
     tp = st.throughput(conn, bin_s, since, until)
     if tp:
-        t = [datetime.fromtimestamp(b) for b, _, _ in tp]
+        t = [datetime.fromtimestamp(b + bin_s / 2) for b, _, _ in tp]
         ax.plot(t, [g * 3600.0 / bin_s for _, g, _ in tp], marker="o", label="successful")
         ax.plot(t, [n * 3600.0 / bin_s for _, _, n in tp], marker=".", alpha=0.6,
                 label="attempted")
         ax.legend()
-        fig.autofmt_xdate()
+        plt.setp(ax.get_xticklabels(), rotation=20, ha="right")
     ax.set_ylabel("picks per hour")
     eta = "-" if summ.eta_per_hour is None else f"{summ.eta_per_hour:.0f}"
-    ax.set_title(f"Throughput over time ({bin_s / 60:.0f} min bins; η {eta}/h)")
+    size = f"{bin_s:.0f} s" if bin_s < 60 else f"{bin_s / 60:.0f} min"
+    ax.set_title(f"Throughput over time ({size} bins, first and last partial; η {eta}/h)")
     ax = axes[2]
     reasons = list(summ.reasons.items())[:10]
     if reasons:

@@ -263,14 +263,14 @@ def run_loop(policy: str = "intercept", seconds: float = 120.0, rate_per_s: floa
 def run_machine_loop(cfg: Any, policy: str = "intercept", seconds: float = 60.0,
                      rate_per_s: float = 2.0, belt_mm_s: float = 300.0, seed: int = 1,
                      scan_ns: int = 2_000_000, fps: float = 15.0, latency_ms: float = 60.0,
-                     **tuning: Any) -> dict[str, Any]:
+                     stats_path: str | None = None, **tuning: Any) -> dict[str, Any]:
     """The same world, driven by the lead's ``PickMachine`` through :class:`TrackingPlanner`.
 
     Fingers close across the object when the grasp is inside the opening (the simulator's
     straddle rule: |error along the closing axis| + width/2 <= opening/2 − 1 mm); the cup
     seals within 15 mm of the object's centre.  Scored by the world's truth.
     """
-    from cell.fsm.pick_machine import PickMachine, PickTuning, PickState
+    from cell.fsm.pick_machine import PickMachine, PickState, PickTuning, outcome_event
     from cell.image import EncoderIn, GripperIn, GripperMode, Health, InputImage, RobotIn, \
         VacuumIn
     from cell.track.planner import TrackingPlanner
@@ -279,6 +279,14 @@ def run_machine_loop(cfg: Any, policy: str = "intercept", seconds: float = 60.0,
     frame = nominal_frame()
     bmap = BeltMap(frame)
     planner = TrackingPlanner(cfg, frame, policy=policy)
+    db = None
+    if stats_path is not None:  # store what the cell would store, stamped in virtual time
+        import time as _time
+
+        from cell.stats import StatsDB
+
+        base = _time.time() - seconds
+        db = StatsDB(stats_path, wall_of=lambda t_ns: base + t_ns * 1e-9, policy=policy)
     tools = planner.tracking.policy.tools
     machine = PickMachine(PickTuning(travel_speed_pct=cfg.robot.travel_speed_pct,
                                      approach_speed_pct=cfg.robot.approach_speed_pct,
@@ -396,7 +404,10 @@ def run_machine_loop(cfg: Any, policy: str = "intercept", seconds: float = 60.0,
             vacuum=VacuumIn(valve_on=machine.valve, pressure_kpa=vac, t_ns=now,
                             health=Health.OK),
             detections=ready)
-        planner.observe(inp, now)
+        gone = planner.observe(inp, now)
+        if db is not None:
+            for ev in gone:
+                db.write_event(ev)
         if not machine.busy:
             job = planner.next_job(inp, now)
             if job is not None:
@@ -413,6 +424,10 @@ def run_machine_loop(cfg: Any, policy: str = "intercept", seconds: float = 60.0,
             stats["results"][r] = stats["results"].get(r, 0) + 1
             stats["ok_self"] += r == "ok"
             planner.finished(o, now)
+            if db is not None:
+                db.write_event(outcome_event(o))
+    if db is not None:
+        db.close()
     stats["ok_truth"] = sum(1 for o in objs if o[6] == "binned")
     stats["picks_per_hour"] = round(stats["ok_truth"] * 3600.0 / seconds, 1)
     return stats

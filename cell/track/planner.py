@@ -75,7 +75,13 @@ class TrackingPlanner:
     def observe(self, inp: InputImage, now_ns: int) -> tuple[Event, ...]:
         trk = self.tracking
         trk.step(now_ns, inp.encoder, inp.detections)
-        return tuple(trk.gone_events())
+        gone = trk.table.drain_gone()
+        if not gone:
+            return ()
+        book = trk.book
+        # the statistics count detected objects per category (ω_i's N_i): name it here
+        return tuple(Event("target.gone", g.as_event_fields() + (
+            ("category", book[g.label].name if g.label in book else g.label),)) for g in gone)
 
     def next_job(self, inp: InputImage, now_ns: int) -> Any:
         from cell.fsm.pick_machine import PickJob

@@ -60,6 +60,7 @@ def test_tracking_planner_end_to_end(cfg):
     assert pl.target_count() == 0
     (ev,) = pl.observe(InputImage(encoder=EncoderIn(count=0, t_ns=now, health=Health.OK)), now)
     assert ev.name == "target.gone" and ev.as_dict()["reason"] == "empty_grasp"
+    assert ev.as_dict()["category"] == recipe.category
 
 
 def test_closed_loop_through_the_pick_machine(cfg):
