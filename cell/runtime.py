@@ -42,9 +42,9 @@ def build_planner(cfg: Config, calibration: Any, *, synthetic_targets: int | Non
 
     if calibration is None:
         return SyntheticPlanner(cfg, synthetic_targets or 50)
-    from cell.planner import TrackingPlanner
+    from cell.track.planner import TrackingPlanner
 
-    return TrackingPlanner(cfg, calibration)
+    return TrackingPlanner(cfg, getattr(calibration, "result", calibration))
 
 
 class EventSink:
