@@ -21,7 +21,7 @@ from cell.track.belt import BeltTracker
 from cell.track.bench import KE, default_book, nominal_frame
 from cell.track.frame import BeltMap
 from cell.track.params import TrackParams
-from cell.track.schedule import PickPlan, Stage, make_policy, track_point
+from cell.track.schedule import PickPlan, Stage, make_policy
 from cell.track.targets import TargetTable
 
 BINS = {"plastic": (-473.0, 96.0, -810.0), "glass_metal": (-344.0, -107.0, -810.0),
