@@ -91,6 +91,7 @@ class Camera:
         self.in_flight: deque[Frame] = deque()
         self._last_delivery = 0
         self.enabled = True
+        self._exposure_travel: dict[int, float] = {}  # seq -> belt travel (truth, benchmarks only)
 
     def expose(self, t_ns: int, travel: float | None = None) -> None:
         self.next_exposure_ns = t_ns + self.period_ns
@@ -101,7 +102,39 @@ class Camera:
         t_del = max(t_ns + int((self.spec.latency_ms + jitter) * 1e6), self._last_delivery)
         self._last_delivery = t_del
         self.seq += 1
+        self._exposure_travel[self.seq] = self.world.travel if travel is None else travel
+        if len(self._exposure_travel) > 512:
+            self._exposure_travel.pop(next(iter(self._exposure_travel)))
         self.in_flight.append(Frame(img, t_ns, t_del, self.seq))
+
+    def truth_of(self, frame: Frame) -> list[dict]:
+        """What really was in a frame (benchmarks only — never hand this to the controller):
+        each visible object's id, label and pixel box of its top and footprint outline."""
+        from cell.sim.objects import footprint
+        travel = self._exposure_travel.get(frame.seq)
+        if travel is None:
+            return []
+        out = []
+        w, h = self.spec.width, self.spec.height
+        for o in self.world.objects:
+            if o.state != "belt":
+                continue
+            poly = footprint(o, o.bx + travel, o.y, 16)
+            pts = np.concatenate([np.c_[poly, np.full(len(poly), o.base_z)],
+                                  np.c_[poly, np.full(len(poly), o.top_z)]])
+            uv = self.model.project(pts)
+            u0, v0 = uv.min(0)
+            u1, v1 = uv.max(0)
+            if u1 < 0 or v1 < 0 or u0 >= w or v0 >= h:
+                continue
+            top = uv[len(poly):].mean(0)
+            out.append({"oid": o.oid, "label": o.label, "distractor": o.distractor,
+                        "box": (float(max(u0, 0)), float(max(v0, 0)), float(min(u1, w - 1)), float(min(v1, h - 1))),
+                        "top_uv": (float(top[0]), float(top[1])),
+                        "x_mm": o.bx + travel, "y_mm": o.y, "yaw_deg": o.yaw,
+                        "width_mm": o.width, "length_mm": o.length, "height_mm": o.height,
+                        "clipped": bool(u0 < 0 or v0 < 0 or u1 >= w or v1 >= h)})
+        return out
 
     def deliver(self, t_ns: int, out: deque) -> None:
         while self.in_flight and self.in_flight[0].t_delivered_ns <= t_ns:

@@ -29,6 +29,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     ck.set_defaults(func=_check)
     ls = ss.add_parser("scenarios", help="list the packaged scenarios")
     ls.set_defaults(func=_list)
+    tr = ss.add_parser("truth", help="success / recovery / purity from a truth log (JSON lines)")
+    tr.add_argument("file")
+    tr.add_argument("--json", action="store_true")
+    tr.set_defaults(func=_truth)
 
 
 def register_bench(bench_sub: argparse._SubParsersAction) -> None:
@@ -95,6 +99,29 @@ def _list(args: argparse.Namespace) -> int:
         print(f"{n:16s} {sc.feed.kind:10s} {sc.belt_speed_mm_s:6.0f} mm/s  distractors {sc.distractors_per_m:g}/m"
               f"  clutter {sc.clutter:g}")
     return 0
+
+
+def _truth(args: argparse.Namespace) -> int:
+    from cell.sim.truth import read, summary
+    s = summary(read(args.file), bin_for_label=BIN_FOR_LABEL)
+    if args.json:
+        print(json.dumps(s, default=str))
+        return 0
+    print(f"objects {s['objects']}, sorted into the right bin {s['success']} "
+          f"({100 * s['success_rate']:.1f} %), attempts {s['attempts']}")
+    for lab, d in s["by_label"].items():
+        print(f"  {lab:15s} {d['success']:4d}/{d['total']:<4d} {100 * d['rate']:5.1f} %  missed {d['missed']}"
+              f" dropped {d['dropped']} broken {d['broken']} wrong bin {d['binned_wrong']}")
+    r = s["recovery"]
+    print(f"  recovery: {r['recovered']}/{r['failed_first']} objects binned after a failed attempt")
+    for b, p in s["purity"].items():
+        print(f"  bin {b}: {p['items']} items, purity {100 * p['purity']:.1f} %")
+    return 0
+
+
+# the reference cell's bins (cell.yaml): plastic, glass_metal, paper, residual
+BIN_FOR_LABEL = {"plastic_bottle": 0, "bag": 0, "glass_bottle": 1, "metal_can": 1, "carton": 2,
+                 "fruit": 3, "other": 3}
 
 
 def bench_world(scenario: str = "dense", seconds: float = 60.0, render: bool = False,

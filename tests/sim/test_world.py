@@ -135,3 +135,20 @@ def test_jog_onto_a_marker_lands_within_the_touch_noise_limit():
     true = w.geometry.to_robot(np.array([*w.board.to_world(np.array([[-10.0, -10.0]]), 0.0)[0], 0.0]))
     p = np.array(w.jog_target(1))
     assert 0 < np.abs(p - true).max() <= 0.4 + 1e-9
+
+
+def test_frame_truth_boxes_contain_the_objects_the_frame_shows():
+    w = World(by_name("paper-clean"), render=True)
+    w.advance(12 * NS)
+    f = w.poll_frames()[-1]
+    boxes = w.camera.truth_of(f)
+    assert boxes
+    gray = cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY).astype(float)
+    for b in boxes:
+        u0, v0, u1, v1 = (int(round(v)) for v in b["box"])
+        if b["clipped"] or (u1 - u0) < 20:
+            continue
+        cu, cv = (u0 + u1) // 2, (v0 + v1) // 2
+        # objects are brighter or more colourful than the dark belt somewhere inside their box
+        patch = f.image[v0:v1, u0:u1].astype(float)
+        assert patch.max() > 110 or np.ptp(patch, axis=2).max() > 60, b
