@@ -181,3 +181,57 @@ def cmd_bench(args: argparse.Namespace) -> int:
     r = run(args.targets, args.calls, args.repeat)
     print(json.dumps(r) if args.json else format_table(r))
     return 0
+
+
+class FeedPlanner:
+    """The real :class:`~cell.track.planner.TrackingPlanner` kept at about ``n_targets``
+    targets by a synthetic camera feed — for ``cell bench scan`` (its ``feed(now)`` hook puts
+    the detections into the input image, so the scan does the real per-detection work).
+
+    Targets are spaced evenly from the camera to the downstream line in four lanes across
+    the belt (neighbours farther apart than the duplicate radius); the calibration is the
+    simulator's nominal cell with the configured L1, L2 and encoder scale.
+    """
+
+    def __init__(self, cfg: Any, n_targets: int = 50) -> None:
+        from dataclasses import replace
+
+        from cell.track.planner import TrackingPlanner
+
+        frame = replace(nominal_frame(), Ke=1.0 / cfg.belt.counts_per_mm,
+                        L1=cfg.lines.upstream_mm, L2=cfg.lines.downstream_mm)
+        self.inner = TrackingPlanner(cfg, frame, max_targets=max(64, 2 * n_targets))
+        self.n = n_targets
+        self.spacing = (frame.L1 + frame.L2) / n_targets
+        self.labels = sorted({lab for r in cfg.recipes if r.enabled for lab in r.labels}) \
+            or ["plastic_bottle"]
+        self._k = 0
+        self._s_last: float | None = None
+        self._frame = frame
+        self.observe = self.inner.observe
+        self.next_job = self.inner.next_job
+        self.finished = self.inner.finished
+        self.set_recipes = self.inner.set_recipes
+        self.target_count = self.inner.target_count
+
+    def _det(self, bx: float, t_e: int) -> Detection:
+        k = self._k
+        self._k += 1
+        by = (-150.0, -50.0, 50.0, 150.0)[k % 4]
+        c, s = math.cos(self._frame.theta), math.sin(self._frame.theta)
+        return Detection(t_e, self.labels[k % len(self.labels)], 0.9, 0.0, 0.0,
+                         c * bx - s * by, s * bx + c * by, 10.0 * (k % 18), 60.0, 180.0)
+
+    def feed(self, now_ns: int) -> tuple[Detection, ...]:
+        belt = self.inner.tracking.belt
+        if not belt.ready:
+            return ()
+        t_e = belt.last_t_ns  # a measured sample: the exposure sits exactly on the belt
+        s = belt.position_at(t_e)
+        if self._s_last is None:  # first fill: the whole stretch camera → downstream line
+            self._s_last = s
+            return tuple(self._det(i * self.spacing, t_e) for i in range(self.n))
+        if s - self._s_last >= self.spacing:
+            self._s_last += self.spacing
+            return (self._det(0.0, t_e),)
+        return ()

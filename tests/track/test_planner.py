@@ -71,3 +71,18 @@ def test_closed_loop_through_the_pick_machine(cfg):
     assert r["attempted"] >= 8
     assert r["ok_truth"] >= 0.9 * r["attempted"]
     assert abs(r["ok_self"] - r["ok_truth"]) <= 1
+
+
+def test_feed_planner_keeps_about_n_targets(cfg):
+    from cell.track.bench import FeedPlanner
+
+    fp = FeedPlanner(cfg, 50)
+    ke = 1.0 / cfg.belt.counts_per_mm
+    seen = []
+    for i in range(6000):  # 30 s of 5 ms scans at 104 mm/s: the belt turns over twice
+        now = 10**9 + i * 5_000_000
+        enc = EncoderIn(count=104.0 * now * 1e-9 / ke, t_ns=now, health=Health.OK)
+        fp.observe(InputImage(encoder=enc, detections=fp.feed(now)), now)
+        if i > 100 and i % 500 == 0:
+            seen.append(fp.target_count())
+    assert min(seen) >= 45 and max(seen) <= 52
