@@ -95,7 +95,7 @@ def test_registration_top_level_and_under_an_existing_sim_parser() -> None:
     sub = ap.add_subparsers(dest="command")
     sim = sub.add_parser("sim")
     sim_sub = sim.add_subparsers(dest="sim_command")
-    sim_sub.add_parser("frame")
+    sim_sub.add_parser("frame").set_defaults(func=print)
     live_cli.register(sub)
     live_cli.add_sim_subcommands(sim_sub)  # a second call is harmless
     a = ap.parse_args(["sim", "devices", "--json", "--robot-port", "0"])
@@ -106,3 +106,23 @@ def test_registration_top_level_and_under_an_existing_sim_parser() -> None:
     assert a.func is live_cli.cmd_devices and a.no_rtu
     a = ap.parse_args(["sim-live", "--seed", "3"])
     assert a.func is live_cli.cmd_run and a.seed == 3
+    # a bare `sim --scenario NAME` is the live mode; the simulator's own subcommands still win
+    a = ap.parse_args(["sim", "--scenario", "dense", "--json"])
+    assert a.func is live_cli.cmd_run and a.scenario == "dense" and a.json
+    assert ap.parse_args(["sim", "frame"]).func is print
+
+
+def test_bare_sim_run_is_not_forced_on_a_sim_parser_with_options() -> None:
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="command")
+    sim = sub.add_parser("sim")
+    sim.add_argument("--verbose", action="store_true")
+    sim_sub = sim.add_subparsers(dest="sim_command")
+    sim_sub.required = True
+    live_cli.register(sub)
+    assert sim_sub.required  # left alone: the simulator engineer owns that parser
+    assert ap.parse_args(["sim", "devices"]).func is live_cli.cmd_devices
+    bench = argparse.ArgumentParser().add_subparsers(dest="bench")
+    live_cli.register_bench(bench)
+    live_cli.register_bench(bench)
+    assert "sim-live" in bench.choices
