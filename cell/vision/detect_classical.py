@@ -161,6 +161,7 @@ class ClassicalDetector:
             c = np.median(small.reshape(-1, 3), axis=0)
             out = np.empty_like(lab)
             out[:] = np.round(c).astype(np.uint8)
+            self._bg_full = out
             return out
         if self._bg_small is None:
             self._bg_small = np.median(self._ring[: self._ring_n], axis=0).astype(np.uint8)
@@ -247,7 +248,10 @@ class ClassicalDetector:
 
     # -- features ----------------------------------------------------------------
     @staticmethod
-    def features(frame_bgr: np.ndarray, lab: np.ndarray, contour: np.ndarray) -> np.ndarray:
+    def features(frame_bgr: np.ndarray, lab: np.ndarray, contour: np.ndarray,
+                 bg: np.ndarray | None = None) -> np.ndarray:
+        """Colour and shape of one blob; ``bg`` (the belt background, Lab) makes lightness
+        relative to the belt under the object, so lens shading does not change it."""
         x, y, w, h = cv2.boundingRect(contour)
         m = np.zeros((h, w), np.uint8)
         cv2.drawContours(m, [contour], -1, 255, -1, offset=(-x, -y))
@@ -275,7 +279,10 @@ class ClassicalDetector:
             math.log(max(area, 1.0)),
             math.log(max(short, 1.0)),
         ]
+        l_mean = float(lb[:, 0].mean())
+        l_bg = float(bg[y:y + h, x:x + w][sel][:, 0].mean()) if bg is not None else 128.0
         colour = [
+            l_mean / max(l_bg, 1.0) / 4.0,
             float(sat.mean()), float(hsv[:, 2].mean()) / 255.0,
             float(lb[:, 0].std()) / 64.0,
             float(lb[:, 0].mean()) / 255.0, (float(lb[:, 1].mean()) - 128) / 64.0,
@@ -288,7 +295,7 @@ class ClassicalDetector:
         """(contour, features) for every blob: the training view of the detector."""
         lab = self._lab(frame_bgr)
         mask = self.foreground(frame_bgr, lab)
-        return [(c, self.features(frame_bgr, lab, c)) for c in self.blobs(mask)]
+        return [(c, self.features(frame_bgr, lab, c, self._bg_full)) for c in self.blobs(mask)]
 
     def detect(self, frame_bgr: np.ndarray) -> list[RawDetection]:
         t0 = time.perf_counter_ns()
@@ -299,7 +306,7 @@ class ClassicalDetector:
         t2 = time.perf_counter_ns()
         out = []
         for c in contours:
-            cid, conf = self.classify(self.features(frame_bgr, lab, c))
+            cid, conf = self.classify(self.features(frame_bgr, lab, c, self._bg_full))
             if self.names[cid] in self.cfg.ignore:
                 continue
             x, y, w, h = cv2.boundingRect(c)

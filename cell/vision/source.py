@@ -211,13 +211,18 @@ def open_source(spec: str, latency_ms: float = 0.0, fps: float | None = None,
     """A source from its ``cell.yaml`` spelling (``devices.camera.source``).
 
     ``"0"`` a device index, ``"folder:PATH"`` or an existing directory a replay, ``"sim"``
-    the simulator's camera (``sim`` is then the callable giving ``(frame, exposure_ns)``),
-    anything else a file or stream URL for VideoCapture.  ``record`` wraps the source in
+    the simulator's camera in-process (``sim`` is then the callable giving ``(frame,
+    exposure_ns)``), ``"net:HOST:PORT"`` / ``"net:unix:PATH"`` the live simulator's frame
+    link, anything else a file or stream URL for VideoCapture.  ``record`` wraps the source in
     a :class:`Recorder` writing into that folder.
     """
     lat = int(latency_ms * 1e6)
     src: FrameSource
-    if spec == "sim":
+    if spec.startswith("net:"):
+        from cell.vision.source_net import open_net_source
+
+        src = open_net_source(spec)
+    elif spec == "sim":
         if sim is None:
             raise ValueError("camera source 'sim' needs the simulator's frame callable")
         src = CallableSource(sim, latency_ns=lat)
