@@ -853,6 +853,7 @@ class RuntimeHandler:
             touches = dict(cal.get(key) or {})
             touches[str(f.get("n"))] = {"robot": pt(f.get("robot", ())), "encoder": f.get("encoder")}
             cal[key] = touches
+            cal["touch_events"] = int(cal.get("touch_events", 0)) + 1  # a redo at the same spot too
         elif name == "calib.touches":
             cal["step"] = "done"
             cal["result"] = {"e0": f.get("e0"), "e1": f.get("e1"), "e2": f.get("e2"),

@@ -316,47 +316,59 @@ def calibrate_guide(client: ApiClient, inp: Any = None, out: Any = None, *,
         write(f"calibration starts from idle; the cell is {state}"
               + (" — `cell stop` first" if state == "run" else " — `cell reset` first"))
         return EXIT_REFUSED
-    shown = ""
-    refusal_seq = (st.get("last_refusal") or {}).get("seq")
-    sent = True
+    def look() -> tuple[str, dict[str, Any], dict[str, Any]]:
+        st = client.call("status")
+        cal = st.get("calibration")
+        ref = st.get("last_refusal")
+        return (str(st.get("state")), dict(cal) if isinstance(cal, Mapping) else {},
+                dict(ref) if isinstance(ref, Mapping) else {})
+
+    def effect(action: str, arg: int, state: str, cal: Mapping[str, Any]) -> Any:
+        # what the command changes once the cell has taken it (events lag the state a bit)
+        if action == "capture":
+            return cal.get("captures")
+        if action == "touch":
+            return cal.get("touch_events")
+        return state
+
+    state, cal, ref = look()
+    refusal_seq = ref.get("seq")
+    shown: tuple[str, str] = ("", "")
+    checked = ""
     while True:
-        # wait for the cell to take the last command (state, progress or a refusal changes)
-        deadline = time.monotonic() + (wait_s if sent else 0.0)
-        sent = False
-        while True:
-            st = client.call("status")
-            state = str(st.get("state"))
-            cal = st.get("calibration") if isinstance(st.get("calibration"), Mapping) else {}
-            ref = st.get("last_refusal") if isinstance(st.get("last_refusal"), Mapping) else {}
-            view = json.dumps([state, cal], sort_keys=True, default=str)
-            if view != shown or ref.get("seq") != refusal_seq or time.monotonic() > deadline:
-                break
-            time.sleep(0.05)
         if ref.get("seq") != refusal_seq:
             refusal_seq = ref.get("seq")
             write(f"refused: {ref.get('reason')}")
+        view = (state, _progress(state, cal))
         if view != shown:
-            old_state = json.loads(shown)[0] if shown else ""
-            shown = view
-            if state != old_state and state in STEP_TEXT:
+            if state != shown[0] and state in STEP_TEXT:
                 write(STEP_TEXT[state])
                 write(GUIDE_KEYS)
-            if state in STEP_TEXT:
-                write(_progress(state, cal))
-            if state == "calibrate_2" and len(_touch_numbers(cal, "upstream")) == 4:
+            shown = view
+            if view[1]:
+                write(view[1])
+        if state == "calibrate_2" and len(_touch_numbers(cal, "upstream")) == 4:
+            touches = json.dumps(cal.get("upstream"), sort_keys=True)
+            if touches != checked:  # check each new set of four once
+                checked = touches
                 problems = upstream_check(cal)
                 write("upstream touches check: " + ("ok — type n" if not problems else
                                                     "FAILED (the board must not move; redo):"))
                 for msg in problems:
                     write(f"  {msg}")
-            if not state.startswith("calibrate_"):
-                if cal.get("step") == "done" and cal.get("result"):
-                    return finish_calibration(cal["result"], touch_log, method, write)
-                if cal.get("step") == "aborted":
-                    write("calibration aborted; the cell is idle")
-                    return EXIT_REFUSED
-                write(f"the cell left calibration (state {state})")
+        if not state.startswith("calibrate_"):
+            # the state changes in the scan; the result comes as an event a moment later
+            deadline = time.monotonic() + wait_s
+            while cal.get("step") not in ("done", "aborted") and time.monotonic() < deadline:
+                time.sleep(0.05)
+                state, cal, ref = look()
+            if cal.get("step") == "done" and cal.get("result"):
+                return finish_calibration(cal["result"], touch_log, method, write)
+            if cal.get("step") == "aborted":
+                write("calibration aborted; the cell is idle")
                 return EXIT_REFUSED
+            write(f"the cell left calibration (state {state})")
+            return EXIT_REFUSED
         line = inp.readline()
         if not line:
             write("input ended; the cell stays in calibration — resume with `cell calibrate guide`")
@@ -366,24 +378,32 @@ def calibrate_guide(client: ApiClient, inp: Any = None, out: Any = None, *,
             write("left; the cell stays in calibration — resume with `cell calibrate guide`, "
                   "or abort with a")
             return EXIT_REFUSED
-        if key in ("", "s", "status", "?"):
-            write(_progress(state, cal) or state)
+        actions = {"c": ("capture", 0), "capture": ("capture", 0), "n": ("next", 0),
+                   "next": ("next", 0), "a": ("abort", 0), "abort": ("abort", 0),
+                   **{str(i): ("touch", i) for i in (1, 2, 3, 4)}}
+        if key not in actions:
+            write(_progress(state, cal) if key in ("", "s", "status", "?")
+                  else f"unknown key {key!r}; {GUIDE_KEYS}")
             continue
-        sent = True
+        action, n = actions[key]
+        before = effect(action, n, state, cal)
         try:
-            if key in ("c", "capture"):
-                client.call("calibrate", action="capture")
-            elif key in ("1", "2", "3", "4"):
-                client.call("calibrate", action="touch", n=int(key))
-            elif key in ("n", "next"):
-                client.call("calibrate", action="next")
-            elif key in ("a", "abort"):
-                client.call("calibrate", action="abort")
+            if action == "touch":
+                client.call("calibrate", action="touch", n=n)
             else:
-                sent = False
-                write(f"unknown key {key!r}; {GUIDE_KEYS}")
+                client.call("calibrate", action=action)
         except CellRefused as e:
             write(f"refused: {e}")
+            continue
+        deadline = time.monotonic() + wait_s
+        while True:
+            state, cal, ref = look()
+            if effect(action, n, state, cal) != before or ref.get("seq") != refusal_seq:
+                break
+            if time.monotonic() > deadline:
+                write(f"no answer from the cell to '{key}' within {wait_s:g} s; type s to look again")
+                break
+            time.sleep(0.05)
 
 
 def cmd_calibrate_guide(args: argparse.Namespace, client: ApiClient) -> int:

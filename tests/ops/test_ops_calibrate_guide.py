@@ -108,6 +108,25 @@ def test_guide_three_steps_with_a_redone_touch(live_cell, short_tmp):
     g = Lines(proc)
     markers = BoardSpec().marker_points()
     try:
+        _drive(g, proc, sock, cfg, markers)
+    except AssertionError as e:
+        raise AssertionError(f"{e}\n--- guide output ---\n{g.text()}") from None
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
+        proc.stdin.close()
+        g.done()
+    text = g.text()
+    assert "upstream touches check: FAILED" in text
+    assert "touch residuals:" in text and "good.  Store it with: cell calibrate solve" in text
+    log = read_touch_log(out)
+    np.testing.assert_allclose(log.upstream, OFFSET + markers, atol=1e-6)
+    assert log.e2 > log.e1 > log.e0
+
+
+def _drive(g: Lines, proc: subprocess.Popen[str], sock, cfg, markers) -> None:
+    if True:
         with ApiClient(sock, timeout=20) as cl:
             wait_until(lambda: "Step 1 of 3" in g.text() or proc.poll() is not None, what="step 1")
             assert proc.poll() is None, g.text()
@@ -142,15 +161,3 @@ def test_guide_three_steps_with_a_redone_touch(live_cell, short_tmp):
                            in g.text(), what=f"downstream touch {n}")
             g.type("n")
             assert proc.wait(60) == 0, g.text()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(30)
-        proc.stdin.close()
-        g.done()
-    text = g.text()
-    assert "upstream touches check: FAILED" in text
-    assert "touch residuals:" in text and "good.  Store it with: cell calibrate solve" in text
-    log = read_touch_log(out)
-    np.testing.assert_allclose(log.upstream, OFFSET + markers, atol=1e-6)
-    assert log.e2 > log.e1 > log.e0
