@@ -97,3 +97,27 @@ def test_stale():
     assert b.stale(0)
     b.update(1_000_000_000, 0.0)
     assert not b.stale(1_400_000_000) and b.stale(1_600_000_000)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(1, 50_000_000), st.floats(-50.0, 50.0)),
+                min_size=2, max_size=80),
+       st.integers(4, 64))
+def test_interpolation_hits_samples_and_stays_between(steps, cap):
+    b = BeltTracker(KE, capacity=cap)
+    t, c = 0, 0.0
+    kept = []
+    for dt, dc in steps:
+        t += dt
+        c += dc
+        b.update(t, c)
+        kept.append((t, c))
+    kept = kept[-cap:]
+    for (t0, c0), (t1, c1) in zip(kept, kept[1:]):
+        assert b.position_at(t0) == pytest.approx(c0 * KE, abs=1e-9)
+        mid = b.position_at((t0 + t1) // 2)
+        assert min(c0, c1) * KE - 1e-9 <= mid <= max(c0, c1) * KE + 1e-9
+    assert b.position_at(kept[-1][0]) == pytest.approx(kept[-1][1] * KE, abs=1e-9)
