@@ -166,6 +166,8 @@ class LiveOptions:
     seed: int = 0
     belt_pct: float = 0.0  # start the belt at this drive setpoint (no controller needed)
     frames: Address = ("127.0.0.1", 43100)
+    render_on_demand: bool = True  # render only while a frame client is connected (saves ~30 % CPU)
+    truth_path: str = ""  # stream the truth log here as records arrive (survives a crash)
 
 
 class _Servers:
@@ -271,12 +273,22 @@ class LiveSim:
         self.frame_server = FrameServer(self.opt.frames)
         self.frame_stats = FrameStats()
         self._world_lock = threading.Lock()  # the loop steps the world; write_truth reads it
+        self._truth_file = None
+        if self.opt.truth_path:
+            self._truth_file = open(self.opt.truth_path, "w", encoding="utf-8", buffering=1)
+            for rec in self.world.truth.records:  # anything the build already logged
+                self._truth_file.write(json.dumps(rec, sort_keys=True) + "\n")
+            self.world.truth.sink = self._truth_file
         self.loop = RealTimeLoop(self._step, int(self.opt.period_ms * 1e6))
         self.addresses: LiveAddresses | None = None
 
     def _step(self, now: int) -> None:
+        cam = self.world.camera
+        if cam is not None and self.opt.render_on_demand:
+            # rendering never changes the truth (the camera has its own random stream)
+            cam.enabled = self.frame_server.clients() > 0
         with self._world_lock:
-            n0 = self.world.camera.seq if self.world.camera is not None else 0
+            n0 = cam.seq if cam is not None else 0
             t = time.perf_counter()
             self.lp.advance(now)
             if self.world.camera is not None and self.world.camera.seq != n0:
@@ -307,7 +319,7 @@ class LiveSim:
         with self._world_lock:
             self.lp.advance(time.monotonic_ns())
         if cam is not None:
-            cam.enabled = True
+            cam.enabled = not self.opt.render_on_demand
         self.loop.start()
         self.addresses = LiveAddresses(robot, modbus, rtu, format_address(faddr))
         return self.addresses
@@ -316,6 +328,19 @@ class LiveSim:
         self.loop.stop()
         self.frame_server.stop()
         self._servers.stop()
+        with self._world_lock:
+            if self._truth_file is not None:
+                self.world.truth.sink = None
+                self._truth_file.close()
+                self._truth_file = None
+
+    def place_board(self, cx: float, cy: float, yaw_deg: float) -> None:
+        """Lay the calibration board on the belt centred at world (cx, cy) mm, turned by yaw (deg)."""
+        import math
+        c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+        # the board's centre is (90, 60) in board coordinates; board y is clockwise of x
+        with self._world_lock:
+            self.world.place_board(cx - (c * 90 + s * 60), cy - (s * 90 - c * 60), yaw_deg)
 
     def write_truth(self, path: str) -> int:
         """Write the truth log (JSON lines); returns the number of records."""

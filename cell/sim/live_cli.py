@@ -50,7 +50,14 @@ def _run_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frame-port", type=int, default=DEFAULT_FRAME_PORT, help="frame server TCP port (0 = any free)")
     p.add_argument("--frame-socket", default="", help="serve frames on this Unix socket instead of TCP")
     p.add_argument("--no-render", action="store_true", help="no camera frames (devices and world only)")
-    p.add_argument("--truth", default="", metavar="FILE", help="write the truth log (JSON lines) here at exit")
+    p.add_argument("--truth", default="", metavar="FILE",
+                   help="the truth log (JSON lines), written as it happens and complete at exit")
+    p.add_argument("--always-render", action="store_true",
+                   help="render frames even while no frame client is connected")
+    p.add_argument("--board-at", type=float, nargs=3, default=None, metavar=("X", "Y", "YAW"),
+                   help="lay the calibration board on the belt, centred at world X Y mm, turned YAW deg")
+    p.add_argument("--status-every", type=float, default=0.0, metavar="S",
+                   help="print a status JSON line to stderr every S seconds")
     p.set_defaults(func=cmd_run)
 
 
@@ -108,13 +115,23 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
 
 
 # --------------------------------------------------------------------------- running
-def _wait_for_signal(seconds: float) -> None:
+def _wait_for_signal(seconds: float, every: float = 0.0, tick: object = None) -> None:
+    import time
     done = threading.Event()
     old = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
         old[sig] = signal.signal(sig, lambda *_: done.set())
+    end = time.monotonic() + seconds if seconds > 0 else None
     try:
-        done.wait(seconds if seconds > 0 else None)
+        while not done.is_set():
+            left = None if end is None else end - time.monotonic()
+            if left is not None and left <= 0:
+                break
+            step = every if every > 0 else left
+            if left is not None and step is not None:
+                step = min(step, left)
+            if not done.wait(step) and every > 0 and callable(tick):
+                tick()
     finally:
         for sig, h in old.items():
             signal.signal(sig, h)
@@ -171,8 +188,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     frames: object = (args.host, args.frame_port)
     if args.frame_socket:
         frames = args.frame_socket.removeprefix("unix:")
+    opt = _options(args, frames)
+    opt.render_on_demand = not args.always_render
+    opt.truth_path = args.truth
     try:
-        live = LiveSim(args.scenario, _options(args, frames), render=not args.no_render, seed=args.seed)
+        live = LiveSim(args.scenario, opt, render=not args.no_render, seed=args.seed)
     except (ConfigError, FileNotFoundError, KeyError, ValueError) as e:
         if isinstance(e, ConfigError):
             raise
@@ -183,6 +203,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     except OSError as e:
         print(f"cell sim run: cannot listen: {e}", file=sys.stderr)
         return 1
+    if args.board_at is not None:
+        live.place_board(*args.board_at)
     try:
         if args.json:
             _say(addr.to_json())
@@ -198,11 +220,12 @@ def cmd_run(args: argparse.Namespace) -> int:
                 _say(f"frames  {addr.frames}   ({cam.width}x{cam.height} @ {cam.fps:g} fps, "
                      f"latency {cam.latency_ms:g} ms; camera source net:{addr.frames})")
             _say("Ctrl-C to stop")
-        _wait_for_signal(args.seconds)
+        _wait_for_signal(args.seconds, args.status_every,
+                         lambda: print(f"cell sim run: {json.dumps(live.status())}", file=sys.stderr, flush=True))
     finally:
         live.stop()
         if args.truth:
-            n = live.write_truth(args.truth)
+            n = live.write_truth(args.truth)  # the same records the stream wrote, now complete
             if not args.json:
                 _say(f"truth log: {args.truth} ({n} records)")
     st = live.status()

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import math
 
+import cv2
 import numpy as np
 
 from cell.image import ConveyorOut, GripperMode, GripperOut, Health, RobotCommand, RobotOp
@@ -99,7 +100,8 @@ def test_a_pick_through_the_real_drivers_moves_the_world_object(tmp_path) -> Non
 def test_run_process_serves_frames_and_devices_and_writes_truth(sim_process, tmp_path) -> None:
     truth = tmp_path / "truth.jsonl"
     p = sim_process(["run", "--scenario", "paper-clean", "--seed", "4", "--json", "--robot-port", "0",
-                     "--modbus-port", "0", "--frame-port", "0", "--no-rtu", "--truth", str(truth)])
+                     "--modbus-port", "0", "--frame-port", "0", "--no-rtu", "--truth", str(truth),
+                     "--board-at", "0", "0", "15"])
     line = p.first_line(timeout=60.0)
     addr = live_addresses_from_json(line)
     assert set(json.loads(line)) == {"robot", "modbus", "rtu", "frames"}
@@ -112,13 +114,18 @@ def test_run_process_serves_frames_and_devices_and_writes_truth(sim_process, tmp
         assert fr is not None, src.stats
         assert fr.image.shape == (600, 800, 3) and fr.image.dtype == np.uint8
         assert 0 < fr.t_exposure_ns < fr.t_capture_ns  # same host clock; delivered after the exposure
-        assert fr.image.std() > 1.0 and 10 < fr.image.mean() < 245  # a rendered (noisy) belt, not a blank buffer
+        # the calibration board lies in view: the frames are good enough for calibration step 1
+        gray = cv2.cvtColor(fr.image, cv2.COLOR_BGR2GRAY)
+        ok, _corners = cv2.findChessboardCornersSB(gray, (10, 7), flags=cv2.CALIB_CB_EXHAUSTIVE)
+        assert ok
         fr2 = src.read()
         assert fr2 is not None and fr2.t_exposure_ns > fr.t_exposure_ns and fr2.index > fr.index
         assert wait_until(lambda: enc.snapshot().health is Health.OK)
         c0 = enc.snapshot().count
         conv.apply(ConveyorOut(run=True, forward=True, speed_pct=100.0))
         assert wait_until(lambda: enc.snapshot().count > c0 + 5.12 * 400)  # 400 mm of belt: objects arrive
+        # the truth log is streamed: spawns are on disk while the simulator still runs
+        assert wait_until(lambda: truth.exists() and '"kind": "spawn"' in truth.read_text())
     finally:
         src.close()
         for b in buses:
