@@ -139,6 +139,7 @@ class ToolPhysics:
         self.grip_width = 0.0
         self.slip_at_z: float | None = None  # a weakly held object falls above this tool z
         self._closing_from: float | None = None  # opening when the current close began
+        self._last_key: tuple = ()
         self._close_target: WasteObject | None = None
         self._close_ok = False
         self._attempt: Attempt | None = None
@@ -190,6 +191,11 @@ class ToolPhysics:
         else:
             target = min(max(cmd.gripper_target_mm, sp.closed_mm), sp.max_opening_mm)
         closing = push or target < self.opening - 1e-6
+        key = (cmd.gripper_mode, cmd.gripper_target_mm, cmd.gripper_push_limit_mm)
+        if key != self._last_key:  # a new command: a new close is judged from where it starts
+            self._last_key = key
+            self._closing_from = None
+            self._close_target = None
         if self.held is not None and self.held_by == "gripper":
             if not closing and target > self.grip_width + sp.clearance_mm:
                 self._drop(world, t_ns, "released")  # fingers open past the object: it falls

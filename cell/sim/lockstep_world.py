@@ -97,3 +97,147 @@ class LockstepPlant:
     @property
     def t_ns(self) -> int:
         return self.world.t_ns
+
+
+# -- a perfect-knowledge picker: a yardstick for the world, never for the controller -------------
+BIN_FOR_LABEL = {"plastic_bottle": 0, "bag": 0, "glass_bottle": 1, "metal_can": 1, "carton": 2,
+                 "fruit": 3, "other": 3}
+FORCE_FOR_LABEL = {"glass_bottle": 20.0, "plastic_bottle": 10.0, "metal_can": 13.0, "fruit": 8.0,
+                   "other": 13.0, "bag": 10.0, "carton": 13.0}
+SUCTION_LABELS = ("bag", "carton")
+
+
+class OraclePicker:
+    """Picks by reading the world's truth (exact poses, exact belt speed) with the simulated
+    robot and tool peers, the way a controller with perfect perception and calibration would.
+
+    It measures the *world*: what the grasp rules, the robot's speed and the feed allow at best,
+    so a controller's figures can be read against a ceiling.  It is not the controller and its
+    numbers are never the project's sorting figures.
+    """
+
+    def __init__(self, lp: LockstepPlant, x_from: float = 800.0, x_to: float = 1480.0,
+                 close_ms: float = 300.0, suction_ms: float = 250.0, release_ms: float = 200.0):
+        self.lp = lp
+        self.x_from, self.x_to = x_from, x_to
+        self.close_ns, self.suction_ns, self.release_ns = (int(close_ms * 1e6), int(suction_ms * 1e6),
+                                                           int(release_ms * 1e6))
+        self.state = "idle"
+        self.until = 0
+        self.target = None
+        self.tool = "gripper"
+        self.r = 0.0
+        self.picks = 0
+        lp.robot.configure(speed=100, accel=100, decel=100)
+
+    def _grasp_pose(self, obj, t_ns: int) -> tuple[float, float, float, float]:
+        import math
+
+        import numpy as np
+        w = self.lp.world
+        x, y = w.object_xy(obj)
+        x += w.belt_speed_mm_s * (t_ns - w.t_ns) / 1e9
+        spec = w.tool.spec
+        if self.tool == "suction":
+            cup = w.geometry.to_robot(np.array([x, y, obj.top_z - 3.0]))
+            ang = math.degrees(math.atan2(cup[1], cup[0]))  # cup outward, flange inward
+            r = ang - spec.suction_rotation_deg
+            a = math.radians(ang)
+            return (cup[0] - math.cos(a) * spec.suction_offset[0], cup[1] - math.sin(a) * spec.suction_offset[0],
+                    cup[2] - spec.suction_offset[2], (r + 180.0) % 360.0 - 180.0)
+        z_w = max(obj.top_z - max(0.5 * obj.height, 12.0), 3.0)
+        p = w.geometry.to_robot(np.array([x, y, z_w]))
+        r = obj.yaw + 90.0 + w._yaw_r - spec.gripper_rotation_deg
+        r = (r + 90.0) % 180.0 - 90.0  # the fingers are symmetric: keep r in [-90, 90)
+        return (float(p[0]), float(p[1]), float(p[2]), r)
+
+    def _choose(self):
+        w = self.lp.world
+        c = [o for o in w.visible_objects() if not o.distractor and self.x_from <= o.bx + w.travel <= self.x_to
+             and not w.covered(o)]
+        return max(c, key=lambda o: o.bx, default=None)
+
+    def step(self, t_ns: int) -> None:
+        lp, robot, plant = self.lp, self.lp.robot, self.lp.plant
+        if t_ns < self.until or (self.state in ("approach", "descend", "to_bin") and robot.moving):
+            return
+        obj = self.target
+        if self.state == "idle":
+            obj = self._choose()
+            if obj is None:
+                return
+            self.target = obj
+            self.tool = "suction" if obj.label in SUCTION_LABELS else "gripper"
+            if self.tool == "gripper":
+                plant.write("gripper", "target", min(obj.width_at(obj.yaw + 90.0) + 8.0, 130.0))
+                plant.write("gripper", "command", "move")
+            robot.configure(speed=100)
+            p = self._grasp_pose(obj, t_ns + 300_000_000)
+            if not robot.move(p[0], p[1], p[2] + 60.0, p[3]).ok:
+                self.target, self.state = None, "idle"
+                obj.attempts += 0
+                self.until = t_ns + 50_000_000
+                lp.world.truth.event(t_ns, "oracle_skip", obj.oid)
+                return
+            self.state = "approach"
+        elif self.state == "approach":
+            if obj.state != "belt":
+                self.state = "idle"
+                return
+            if self.tool == "gripper" and lp.world.tool.moving:
+                # the fingers are still opening: hover over the object until they are
+                p = self._grasp_pose(obj, t_ns + 20_000_000)
+                robot.move(p[0], p[1], p[2] + 60.0, p[3])
+                return
+            p = self._grasp_pose(obj, t_ns + 120_000_000)
+            robot.move(*p)
+            done = robot.done_at_ns() or t_ns
+            p = self._grasp_pose(obj, done)
+            robot.move(*p)
+            self.state = "descend"
+        elif self.state == "descend":
+            v = lp.world.belt_speed_mm_s
+            import math
+            dx, dy = lp.world.geometry.T_wr[0, 0], lp.world.geometry.T_wr[1, 0]  # belt x in robot
+            x, y, z, r = robot.pose()
+            robot.configure(speed=max(100.0 * abs(v) / 5000.0, 0.1))
+            robot.move(x + dx * v * 1.5, y + dy * v * 1.5, z, r)  # trace the belt
+            if self.tool == "gripper":
+                plant.write("gripper", "force", FORCE_FOR_LABEL.get(obj.label, 13.0))
+                plant.write("gripper", "push_limit", 0.0)
+                plant.write("gripper", "command", "push")
+                self.until = t_ns + self.close_ns
+            else:
+                plant.write("gripper", "valve", "on")
+                self.until = t_ns + self.suction_ns
+            self.state = "lift"
+        elif self.state == "lift":
+            robot.configure(speed=100)
+            bx, by, bz = lp.world.geometry.bins_r[BIN_FOR_LABEL.get(obj.label, 3)]
+            x, y, z, r = robot.pose()
+            robot.move(x, y, z + 60.0, r)
+            self.until = t_ns + 60_000_000
+            if self.tool == "suction":  # the cup, not the flange, goes over the bin; flange inward
+                import math
+                sp = lp.world.tool.spec
+                ang = math.atan2(by, bx)
+                r = (math.degrees(ang) - sp.suction_rotation_deg + 180.0) % 360.0 - 180.0
+                bx -= math.cos(ang) * sp.suction_offset[0]
+                by -= math.sin(ang) * sp.suction_offset[0]
+                bz -= sp.suction_offset[2]
+            self._bin = (bx, by, bz, r)
+            self.state = "go_bin"
+        elif self.state == "go_bin":
+            if not robot.move(*self._bin).ok:
+                lp.world.truth.event(t_ns, "oracle_bin_refused", obj.oid)
+            self.state = "to_bin"
+        elif self.state == "to_bin":
+            if self.tool == "gripper":
+                plant.write("gripper", "target", 130.0)
+                plant.write("gripper", "command", "move")
+            else:
+                plant.write("gripper", "valve", "off")
+            self.picks += 1
+            self.until = t_ns + self.release_ns
+            self.target = None
+            self.state = "idle"

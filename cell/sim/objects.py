@@ -139,8 +139,6 @@ def sample_object(rng: np.random.Generator, oid: int, label: str) -> WasteObject
     height = h * width if spec.height_of_width else h
     mass = float(rng.uniform(*spec.mass_g)) / 1000.0
     min_force = mass * (G + LIFT_ACCEL) / (2 * PAD_MU)
-    if spec.shape == "fruit":
-        min_force *= 1.4  # round: contact on a small patch, rolls out easily
     max_force = float(rng.uniform(*spec.max_force))
     colour = spec.colours[int(rng.integers(len(spec.colours)))]
     return WasteObject(

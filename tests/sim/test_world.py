@@ -152,3 +152,11 @@ def test_frame_truth_boxes_contain_the_objects_the_frame_shows():
         # objects are brighter or more colourful than the dark belt somewhere inside their box
         patch = f.image[v0:v1, u0:u1].astype(float)
         assert patch.max() > 110 or np.ptp(patch, axis=2).max() > 60, b
+
+
+def test_oracle_with_perfect_knowledge_sorts_most_of_the_clean_feed():
+    """The world is not rigged against a controller: perfect perception sorts nearly everything."""
+    from cell.sim.cli import BIN_FOR_LABEL, bench_world
+    r = bench_world("paper-clean", seconds=70.0, oracle=True, step_ms=2.0)
+    assert r["objects_done"] >= 10
+    assert r["oracle_success_rate"] >= 0.75

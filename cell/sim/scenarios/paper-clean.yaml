@@ -8,8 +8,8 @@ feed:
   kind: rounds
   rounds: 10               # 10 trials of 10 objects = the paper's 100 grasps per method
   per_round: 10
-  round_length_mm: 1400    # one round is scattered over this much belt
-  round_gap_mm: 600
+  round_length_mm: 2000    # one round is scattered over this much belt
+  round_gap_mm: 1400       # 3.4 m per round at 104 mm/s: ~1100 objects/h presented (paper: 979 sorted/h at 90 %)
   touching: 0.10
   overlapping: 0.02
 mix:                       # percent; paper 7 / plastic 53 / metal 13 / fruit 13 / other 15
