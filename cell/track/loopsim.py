@@ -279,6 +279,8 @@ def run_machine_loop(cfg: Any, policy: str = "intercept", seconds: float = 60.0,
     frame = nominal_frame()
     bmap = BeltMap(frame)
     planner = TrackingPlanner(cfg, frame, policy=policy)
+    ws = planner.tracking.policy.in_workspace  # FastWorkspace over the configured rules
+    refused = 0
     db = None
     if stats_path is not None:  # store what the cell would store, stamped in virtual time
         import time as _time
@@ -398,7 +400,8 @@ def run_machine_loop(cfg: Any, policy: str = "intercept", seconds: float = 60.0,
         inp = InputImage(
             encoder=EncoderIn(count=belt_mm_s * now * 1e-9 / KE, t_ns=now, health=Health.OK),
             robot=RobotIn(x=pose[0], y=pose[1], z=pose[2], r=pose[3], t_ns=now,
-                          moving=not robot.done(now), powered=True, health=Health.OK),
+                          moving=not robot.done(now), powered=True, health=Health.OK,
+                          refused=refused),
             gripper=GripperIn(position_mm=finger, moving=abs(finger - finger_target) > 1e-6,
                               holding=held is not None, t_ns=now, health=Health.OK),
             vacuum=VacuumIn(valve_on=machine.valve, pressure_kpa=vac, t_ns=now,
@@ -412,10 +415,13 @@ def run_machine_loop(cfg: Any, policy: str = "intercept", seconds: float = 60.0,
             job = planner.next_job(inp, now)
             if job is not None:
                 stats["attempted"] += 1
-                machine.note_refusals(0)
+                machine.note_refusals(refused)
                 machine.start(job, now, seq)
         for cmd in machine.update(inp, now):
             seq = cmd.seq
+            if not ws.ws.contains(cmd.x, cmd.y, cmd.z, cmd.r):  # the driver refuses it
+                refused += 1
+                continue
             robot.move(now, (cmd.x, cmd.y, cmd.z, cmd.r), cmd.speed_pct)
         if machine.outcome is not None:
             o = machine.outcome
@@ -429,5 +435,6 @@ def run_machine_loop(cfg: Any, policy: str = "intercept", seconds: float = 60.0,
     if db is not None:
         db.close()
     stats["ok_truth"] = sum(1 for o in objs if o[6] == "binned")
+    stats["refused"] = refused
     stats["picks_per_hour"] = round(stats["ok_truth"] * 3600.0 / seconds, 1)
     return stats

@@ -57,7 +57,9 @@ def workspace_from_config(cfg: Any) -> Any:
 
 class TrackingPlanner:
     def __init__(self, cfg: Any, calibration: Any, *, policy: str | None = None,
-                 tools: ToolGeometry | None = None, **param_overrides: Any) -> None:
+                 tools: ToolGeometry | None = None, start_wait_s: float = 0.05,
+                 early_s: float = 0.08,
+                 **param_overrides: Any) -> None:
         self.cfg = cfg
         frame = calibration if isinstance(calibration, BeltFrame) else \
             BeltFrame.from_calib(calibration)
@@ -70,6 +72,11 @@ class TrackingPlanner:
             in_workspace=workspace_from_config(cfg))
         self.plan: PickPlan | None = None  # the pick running now
         self.retries = int(cfg.policy.retries)
+        # the pick machine chases the object from the start and closes on arrival, so a plan
+        # that would wait for the object to enter the window is only started once the wait
+        # is this short (until then the robot stays where it is)
+        self.start_wait_s = start_wait_s
+        self.early_ns = int(early_s * 1e9)  # how much faster than planned the robot may be
 
     # -- Planner protocol ----------------------------------------------------------------
     def observe(self, inp: InputImage, now_ns: int) -> tuple[Event, ...]:
@@ -88,7 +95,11 @@ class TrackingPlanner:
 
         trk = self.tracking
         plan = trk.policy.choose(now_ns, inp.robot, trk.table, trk.belt)
-        if plan is None:
+        if plan is None or plan.wait_s > self.start_wait_s:
+            return None
+        if plan.t_window_ns > plan.t_intercept_ns - self.early_ns:
+            # the job's track() holds still until the object enters the window; a robot a
+            # little faster than the estimate would close there before the object arrives
             return None
         bin_ = self.cfg.bins.get(plan.choice.bin)
         if bin_ is None:  # a recipe or reject bin the cell does not have: do not pick it

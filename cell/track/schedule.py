@@ -69,6 +69,7 @@ class PickPlan:
     flange: tuple[float, float, float, float]  # flange pose at t_intercept
     approach: tuple[float, float, float, float]  # flange pose above it
     wait_s: float  # idle time at the approach point (pre-positioned ahead of the object)
+    t_window_ns: int  # the object crosses the upstream line (now, if it already has)
     # what track_point needs: the object is (bx0 + s(t), by) in belt coordinates
     bx0: float
     by: float
@@ -184,11 +185,15 @@ class _PolicyBase:
         down = p.downstream_mm - p.downstream_margin_mm
         dl = now_ns + int((down - t.bx0 - s_now) / v * 1e9) if v > 1e-6 else now_ns + (1 << 62)
         t_i = now_ns + int(tau * 1e9)
+        bxn = t.bx0 + s_now
+        up = p.upstream_mm + p.upstream_margin_mm
+        t_win = now_ns + int((up - bxn) / v * 1e9) if (bxn < up and v > 1e-6) else now_ns
         return PickPlan(
             policy=self.name, target_id=t.id, label=t.label, choice=choice, t_plan_ns=now_ns,
             t_descend_ns=t_i - int(desc_s * 1e9), t_intercept_ns=t_i,
             t_grasp_end_ns=t_i + int(choice.dwell_s * 1e9), deadline_ns=dl,
-            intercept=(x, y, z), flange=flange, approach=approach, wait_s=wait_s, bx0=t.bx0,
+            intercept=(x, y, z), flange=flange, approach=approach, wait_s=wait_s,
+            t_window_ns=min(t_win, t_i), bx0=t.bx0,
             by=t.by, pick_dz=choice.pick_height_mm, r_deg=r, offset=offset, s_ref=s_now,
             v_mm_s=v, lead_ns=self._lead_ns(v), belt_map=self.map, stream=stream,
             halt_after_close=halt, reasons=reasons,
@@ -514,9 +519,14 @@ class BaselinePolicy(_PolicyBase):
 
 def track_fn(plan: PickPlan, belt: BeltTracker | None) -> Callable[[int], tuple[float, float]]:
     """``t_ns -> flange (x, y)`` over the object (tool offset applied), as the pick machine's
-    ``PickJob.track`` wants it; uses the live belt tracker when given."""
+    ``PickJob.track`` wants it; uses the live belt tracker when given.
+
+    Never earlier than the object's crossing of the upstream line: before it, the object may
+    be outside the robot's reach (the frame rule), so the robot waits over the entry point."""
+    t_from = plan.t_window_ns
+
     def track(t_ns: int) -> tuple[float, float]:
-        x, y, _, _ = track_point(plan, 0, belt, at_ns=t_ns)
+        x, y, _, _ = track_point(plan, 0, belt, at_ns=t_ns if t_ns > t_from else t_from)
         return x, y
     return track
 

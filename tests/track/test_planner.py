@@ -46,10 +46,13 @@ def test_tracking_planner_end_to_end(cfg):
     assert job.category == recipe.category and job.bin_xyz == tuple(cfg.bins[recipe.bin].at)
     assert job.travel_z == cfg.robot.safe_z_mm and job.force_n == recipe.force_n
     assert pl.target_count() == 1
-    # the object entered the window: it is tracked at the belt's speed
-    x1, y1 = job.track(now)
-    x2, y2 = job.track(now + 1_000_000_000)
+    # tracked at the belt's speed once in the window, held at the entry point before
+    tw = pl.plan.t_window_ns
+    assert tw <= pl.plan.t_intercept_ns - pl.early_ns
+    x1, y1 = job.track(tw)
+    x2, y2 = job.track(tw + 1_000_000_000)
     assert math.hypot(x2 - x1, y2 - y1) == pytest.approx(v, rel=0.01)
+    assert job.track(tw - 500_000_000) == pytest.approx((x1, y1))
     # a failed grasp goes back to the queue once (retries: 1), then it is missed
     out = pm.PickOutcome(job.target_id, job.category, job.tool, pm.PickResult.EMPTY_GRASP,
                          "nothing", now, now)
@@ -71,6 +74,7 @@ def test_closed_loop_through_the_pick_machine(cfg):
     assert r["attempted"] >= 8
     assert r["ok_truth"] >= 0.9 * r["attempted"]
     assert abs(r["ok_self"] - r["ok_truth"]) <= 1
+    assert r["refused"] == 0  # never a move outside the workspace
 
 
 def test_feed_planner_keeps_about_n_targets(cfg):
