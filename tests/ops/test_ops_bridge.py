@@ -10,6 +10,8 @@ from cell.api import ApiServer, CellBridge, build_status, parse_jog
 from cell.apiclient import ApiClient, CellRefused
 from cell.image import Command, CommandKind, InputImage, RobotIn
 
+from ops_helpers import wait_until
+
 
 class MiniScan(threading.Thread):
     """A stand-in scan: drains commands every 2 ms, applies jogs, reports outcomes."""
@@ -65,8 +67,7 @@ def test_bridge_round_trip(setup):
                 cl.call("jog", axis="x", delta=100)
             assert cl.call("status")["devices"]["robot"]["x"] == 350.0
             assert cl.call("start")["message"] == "running"
-            while cl.call("status")["state"] != "run":
-                time.sleep(0.01)
+            wait_until(lambda: cl.call("status")["state"] == "run", what="run")
             with pytest.raises(CellRefused, match="the cell is running"):
                 cl.call("jog", axis="x", delta=1)
             assert cl.call("recipes_check")["valid"] is True

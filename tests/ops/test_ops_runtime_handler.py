@@ -139,7 +139,8 @@ def test_reload_on_file_change(short_tmp, cfg):
     try:
         f = cfg.paths.recipes / "glass_bottle.yaml"
         f.write_text(f.read_text().replace("priority: 7", "priority: 6"))
-        wait_until(lambda: len(staged) == 1, what="the reload after a file change")
+        wait_until(lambda: srv.last_reload is not None, what="the reload after a file change")
+        assert len(staged) == 1
         assert {r.priority for r in staged[0] if r.category == "glass_bottle"} == {6}
         assert srv.last_reload["ok"] and srv.last_reload["source"] == "file change"
 
@@ -169,7 +170,8 @@ def test_reload_on_sighup(short_tmp, cfg):
             f = cfg.paths.recipes / "glass_bottle.yaml"
             f.write_text(f.read_text().replace("priority: 7", "priority: 5"))
             os.kill(os.getpid(), signal.SIGHUP)  # `systemctl reload cell`
-            wait_until(lambda: len(staged) == 1, what="the reload after SIGHUP")
+            wait_until(lambda: srv.last_reload is not None, what="the reload after SIGHUP")
+            assert len(staged) == 1
             assert {r.priority for r in staged[0] if r.category == "glass_bottle"} == {5}
             assert srv.last_reload == {"source": "SIGHUP", "ok": True, "seq": 1, "generation": 1}
         finally:
