@@ -420,5 +420,12 @@ class World:
         pr = self.geometry.to_robot(np.array([p[0], p[1], 0.0]))
         return tuple(pr + touch_noise(self.rng_touch, level or self.scenario.touch_noise))
 
+    def marker_world(self, marker: int) -> tuple[float, float]:
+        """True world (belt-plane) position of board marker 1..4 now (simulated operator side)."""
+        if self.board is None:
+            raise RuntimeError("no board on the belt")
+        p = self.board.to_world(np.array([Board.MARKERS[marker - 1]]), self.travel)[0]
+        return float(p[0]), float(p[1])
+
     def visible_objects(self) -> list[WasteObject]:
         return [o for o in self.objects if o.state == "belt"]
