@@ -90,6 +90,60 @@ def live_addresses_from_json(line: str) -> dict:
     return out
 
 
+class LiveSimProcess:
+    """``cell sim run``/``devices`` as a child process, for harnesses (``cell run --sim`` tests, a
+    live sorting benchmark): starts it with ``--json``, parses the addresses, stops it with SIGTERM.
+
+    ``addresses`` is :func:`live_addresses_from_json` of its first line.  Ports default to 0 (any
+    free port) so parallel runs never collide; pass ``extra`` for anything else
+    (``["--truth", "t.jsonl", "--seed", "3"]``).
+    """
+
+    def __init__(self, command: str = "run", scenario: str | None = "paper-clean", extra: list[str] | None = None,
+                 ports: tuple[int, int, int] = (0, 0, 0), startup_timeout_s: float = 60.0):
+        import os
+        import select
+        import subprocess
+        import sys
+        args = [sys.executable, "-m", "cell.sim.live_cli", command, "--json",
+                "--robot-port", str(ports[0]), "--modbus-port", str(ports[1])]
+        if command == "run":
+            args += ["--frame-port", str(ports[2])]
+            if scenario:
+                args += ["--scenario", scenario]
+        args += list(extra or [])
+        self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     env=dict(os.environ))
+        assert self.proc.stdout is not None
+        ready, _, _ = select.select([self.proc.stdout], [], [], startup_timeout_s)
+        line = self.proc.stdout.readline() if ready else ""
+        if not line:
+            self.proc.kill()
+            _, err = self.proc.communicate(timeout=10)
+            raise RuntimeError(f"live simulator did not start: {err.strip()[-2000:]}")
+        self.line = line.strip()
+        self.addresses = live_addresses_from_json(self.line)
+
+    def stop(self, timeout_s: float = 20.0) -> tuple[int, str]:
+        """SIGTERM, wait; returns (exit code, stderr: the last line is the final status JSON)."""
+        import signal
+        import subprocess
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            _, err = self.proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            _, err = self.proc.communicate(timeout=5)
+        return self.proc.returncode, err
+
+    def __enter__(self) -> "LiveSimProcess":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
 # --------------------------------------------------------------------------- the real-time loop
 @dataclass
 class LoopStats:
@@ -370,5 +424,5 @@ class LiveSim:
         self.stop()
 
 
-__all__ = ["LiveAddresses", "LiveDevices", "LiveOptions", "LiveSim", "LoopStats", "RealTimeLoop",
+__all__ = ["LiveAddresses", "LiveDevices", "LiveOptions", "LiveSim", "LiveSimProcess", "LoopStats", "RealTimeLoop",
            "live_addresses_from_json"]

@@ -115,25 +115,28 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
 
 
 # --------------------------------------------------------------------------- running
-def _wait_for_signal(seconds: float, every: float = 0.0, tick: object = None) -> None:
-    import time
-    done = threading.Event()
-    old = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        old[sig] = signal.signal(sig, lambda *_: done.set())
-    end = time.monotonic() + seconds if seconds > 0 else None
-    try:
-        while not done.is_set():
+class _Signals:
+    """SIGINT/SIGTERM set an event from the start (a stop during setup is not lost)."""
+
+    def __init__(self) -> None:
+        self.done = threading.Event()
+        self._old = {sig: signal.signal(sig, lambda *_: self.done.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def wait(self, seconds: float, every: float = 0.0, tick: object = None) -> None:
+        import time
+        end = time.monotonic() + seconds if seconds > 0 else None
+        while not self.done.is_set():
             left = None if end is None else end - time.monotonic()
             if left is not None and left <= 0:
                 break
             step = every if every > 0 else left
             if left is not None and step is not None:
                 step = min(step, left)
-            if not done.wait(step) and every > 0 and callable(tick):
+            if not self.done.wait(step) and every > 0 and callable(tick):
                 tick()
-    finally:
-        for sig, h in old.items():
+
+    def restore(self) -> None:
+        for sig, h in self._old.items():
             signal.signal(sig, h)
 
 
@@ -155,6 +158,14 @@ def _say(line: str) -> None:
 
 
 def cmd_devices(args: argparse.Namespace) -> int:
+    sigs = _Signals()
+    try:
+        return _devices(args, sigs)
+    finally:
+        sigs.restore()
+
+
+def _devices(args: argparse.Namespace, sigs: _Signals) -> int:
     from cell.sim.live import LiveDevices
     live = LiveDevices(_options(args))
     try:
@@ -174,7 +185,7 @@ def cmd_devices(args: argparse.Namespace) -> int:
             if h is not None:
                 _say("units   " + ", ".join(f"{u}={n}" for u, n in sorted(h.units.items())))
             _say("Ctrl-C to stop")
-        _wait_for_signal(args.seconds)
+        sigs.wait(args.seconds)
     finally:
         live.stop()
     if not args.json:
@@ -183,6 +194,14 @@ def cmd_devices(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    sigs = _Signals()
+    try:
+        return _run(args, sigs)
+    finally:
+        sigs.restore()
+
+
+def _run(args: argparse.Namespace, sigs: _Signals) -> int:
     from cell.confdsl import ConfigError
     from cell.sim.live import LiveSim
     frames: object = (args.host, args.frame_port)
@@ -220,7 +239,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 _say(f"frames  {addr.frames}   ({cam.width}x{cam.height} @ {cam.fps:g} fps, "
                      f"latency {cam.latency_ms:g} ms; camera source net:{addr.frames})")
             _say("Ctrl-C to stop")
-        _wait_for_signal(args.seconds, args.status_every,
+        sigs.wait(args.seconds, args.status_every,
                          lambda: print(f"cell sim run: {json.dumps(live.status())}", file=sys.stderr, flush=True))
     finally:
         live.stop()

@@ -126,3 +126,18 @@ def test_bare_sim_run_is_not_forced_on_a_sim_parser_with_options() -> None:
     live_cli.register_bench(bench)
     live_cli.register_bench(bench)
     assert "sim-live" in bench.choices
+
+
+def test_live_sim_process_helper_gives_addresses_and_stops_cleanly() -> None:
+    from cell.sim.live import LiveSimProcess
+    p = LiveSimProcess("devices", extra=["--no-rtu"])
+    try:
+        assert p.addresses["rtu"] is None and p.addresses["frames"] is None
+        rh, rp = p.addresses["robot"]
+        with socket.create_connection((rh, rp), timeout=5.0) as s:
+            s.sendall(b"<R:p>")
+            s.settimeout(5.0)
+            assert s.recv(256).startswith(b"<ok|Position: ")
+    finally:
+        rc, err = p.stop()
+    assert rc == 0, err
