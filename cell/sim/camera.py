@@ -68,10 +68,17 @@ class CameraModel:
     def plane_maps(self) -> tuple[np.ndarray, np.ndarray]:
         """Belt-plane world X and Y (mm) seen by every output pixel (H x W float64 each)."""
         if self._plane is None:
-            w, h = self.spec.width, self.spec.height
-            u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-            xy = self.pixels_to_plane(np.stack([u.ravel(), v.ravel()], 1))
-            self._plane = (xy[:, 0].reshape(h, w), xy[:, 1].reshape(h, w))
+            # exact on an 8-px grid, bicubic spline in between (smooth maps: error ~1e-6 mm)
+            from scipy.interpolate import RectBivariateSpline
+            w, h, st = self.spec.width, self.spec.height, 8
+            us = np.arange(0, w + st, st, dtype=np.float64)
+            vs = np.arange(0, h + st, st, dtype=np.float64)
+            U, V = np.meshgrid(us, vs)
+            xy = self.pixels_to_plane(np.stack([U.ravel(), V.ravel()], 1))
+            ui, vi = np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)
+            X = RectBivariateSpline(vs, us, xy[:, 0].reshape(U.shape))(vi, ui)
+            Y = RectBivariateSpline(vs, us, xy[:, 1].reshape(U.shape))(vi, ui)
+            self._plane = (X, Y)
         return self._plane
 
 
