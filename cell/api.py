@@ -956,7 +956,9 @@ class Ops:
         self.runtime = runtime
         self.handler = handler if handler is not None else \
             RuntimeHandler(runtime, cfg, on_reload=on_reload, stats=stats)
-        self.server = ApiServer(socket_path if socket_path is not None else cfg.paths.socket,
+        if socket_path is None:  # same rule as the clients: $CELL_SOCKET over the configuration
+            socket_path = os.environ.get("CELL_SOCKET") or cfg.paths.socket
+        self.server = ApiServer(socket_path,
                                 self.handler, tcp_port=tcp_port, token_file=token_file,
                                 watch=cfg.paths.recipes if watch_recipes else None)
         self.notifier = notifier if notifier is not None else Notifier()

@@ -2,6 +2,7 @@
 scan, and systemd sees READY, watchdog pings while scans run, none while the scan is stuck."""
 from __future__ import annotations
 
+import json
 import socket
 import threading
 import time
@@ -164,7 +165,7 @@ from cell.runtime import CellRuntime
 from cell.runtime_cli import SimIOPlant, build_controller
 cfg = load_config(sys.argv[1])
 rt = CellRuntime(cfg, SimIOPlant(cfg), build_controller(cfg, None, synthetic=True))
-ops = attach_ops(rt, cfg, socket_path=sys.argv[2], check_s=0.05)
+ops = attach_ops(rt, cfg, socket_path=None if sys.argv[2] == "-" else sys.argv[2], check_s=0.05)
 try:
     rt.run()
 finally:
@@ -183,10 +184,10 @@ def test_service_process_sigterm_mid_pick(short_tmp):
     dg = Datagrams(str(short_tmp / "notify"))
     sock = short_tmp / "c.sock"
     env = dict(os.environ, NOTIFY_SOCKET=str(short_tmp / "notify"), WATCHDOG_USEC="200000",
-               PYTHONPATH=str(REPO))
+               PYTHONPATH=str(REPO), CELL_SOCKET=str(sock))  # as the unit file sets it
     env.pop("WATCHDOG_PID", None)
     log = open(short_tmp / "log", "w")  # a file, not a pipe: a full pipe would block the cell
-    proc = subprocess.Popen([sys.executable, "-c", SERVICE, str(REPO / "cell.yaml"), str(sock)],
+    proc = subprocess.Popen([sys.executable, "-c", SERVICE, str(REPO / "cell.yaml"), "-"],
                             env=env, cwd=short_tmp, stdout=log, stderr=log)
     try:
         wait_until(lambda: any(m.startswith("READY=1") for m in dg.snapshot()), timeout=60,
@@ -195,6 +196,12 @@ def test_service_process_sigterm_mid_pick(short_tmp):
             cl.call("start")
             wait_until(lambda: cl.call("status").get("pick") not in (None, "idle"), timeout=60,
                        what="a pick in progress")
+        # the real `cell` command finds the service through $CELL_SOCKET
+        r = subprocess.run([sys.executable, "-m", "cell.cli", "status", "--json"], env=env,
+                           cwd=short_tmp, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        st = json.loads(r.stdout)
+        assert st["state"] == "run" and {"fault", "scan", "devices"} <= set(st)
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(60)
         assert rc == 0, (short_tmp / "log").read_text()
