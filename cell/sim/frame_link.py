@@ -126,7 +126,7 @@ class _Client:
 class FrameServer:
     """Accepts clients and fans out every :meth:`publish`-ed frame (newest wins per client)."""
 
-    def __init__(self, address: Address = ("127.0.0.1", 0), sndbuf: int = 4 * 1024 * 1024):
+    def __init__(self, address: Address = ("127.0.0.1", 0), sndbuf: int = 1024 * 1024):
         self.requested = address
         self.sndbuf = sndbuf
         self.address: Address | None = None
@@ -204,7 +204,8 @@ class FrameServer:
                 return
             if s.family == socket.AF_INET:
                 s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            # a small kernel buffer keeps "newest frame" honest: frames wait in our slot, not in the kernel
+            # a small kernel buffer (Linux doubles it: ~1.5 frames of 800x600) keeps "newest frame"
+            # honest: frames wait in our one-frame slot, where a newer one replaces them, not in the kernel
             s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.sndbuf)
             s.settimeout(None)
             c = _Client(s, format_address(peer) if peer else "unix", self)
