@@ -70,10 +70,13 @@ class LockstepPlant:
         (calibration runs lay the board with ``world.place_board``)."""
         seed = scenario.seed if seed is None else seed
         truth = scenario.truth
-        pp = PlantParams(counts_per_mm=truth.counts_per_mm)
+        nominal_max = PlantParams().max_belt_speed_mm_s
+        # the drive's true speed per % differs from its data sheet: only the encoder tells the truth
+        pp = PlantParams(counts_per_mm=truth.counts_per_mm,
+                         max_belt_speed_mm_s=nominal_max * (1.0 + scenario.perturbation.drive_speed_pct / 100.0))
         plant = Plant(pp, t0_ns=t0_ns)
-        if start_belt:
-            plant.write("conveyor", "setpoint", 100.0 * scenario.belt_speed_mm_s / pp.max_belt_speed_mm_s)
+        if start_belt:  # the setpoint a controller would send for the scenario's nominal speed
+            plant.write("conveyor", "setpoint", 100.0 * scenario.belt_speed_mm_s / nominal_max)
             plant.write("conveyor", "command", "run_forward")
         robot = RobotModel(RobotModelParams(seed=seed), t0_ns=t0_ns)
         spec = ToolSpec(finger_speed_mm_s=pp.gripper_speed_mm_s, max_opening_mm=pp.gripper_max_mm)

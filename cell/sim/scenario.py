@@ -162,6 +162,7 @@ class Perturbation:
     belt_tilt_deg: tuple[float, float] = (0.0, 0.0)  # belt plane about S x, S y
     belt_direction_deg: float = 0.0
     encoder_pct: float = 0.0
+    drive_speed_pct: float = 0.0  # the drive's true mm/s per % setpoint vs nominal (500 mm/s at 100 %)
 
 
 def build_geometry(camera: CameraSpec, p: Perturbation, belt_width_mm: float = 600.0,
@@ -322,6 +323,7 @@ def load(path: Path | str, problems: Problems | None = None) -> Scenario:
         belt_tilt_deg=_vec(b, "tilt_deg", 2, (0.0, 0.0), 2, "deg"),
         belt_direction_deg=b.getfloat("direction_deg", 0.0, minval=-10, maxval=10, unit="deg"),
         encoder_pct=b.getfloat("encoder_pct", 0.0, minval=-10, maxval=10, unit="%"),
+        drive_speed_pct=b.getfloat("drive_speed_pct", 0.0, minval=-20, maxval=20, unit="%"),
     )
     for s in (c, r, b, ts):
         s.finish()

@@ -85,7 +85,9 @@ class World:
         self.rng_tool = np.random.default_rng(tool_ss)
         self.rng_touch = np.random.default_rng(touch_ss)
         self.t_ns = t0_ns
-        self.belt: BeltDrive = belt or ConstantBelt(scenario.belt_speed_mm_s)
+        # standalone: the belt at the speed the drive really gives for the nominal setpoint
+        self.belt: BeltDrive = belt or ConstantBelt(
+            scenario.belt_speed_mm_s * (1.0 + scenario.perturbation.drive_speed_pct / 100.0))
         self.travel = 0.0  # true belt travel since start, mm
         # a drive model with its own travel (the plant's belt) is followed exactly
         self._belt_mm = getattr(self.belt, "belt_mm", None) if hasattr(self.belt, "advance") else None

@@ -34,6 +34,7 @@ truth:
     direction_deg: -0.6
     tilt_deg: [-0.04, 0.02]
     encoder_pct: 0.8
+    drive_speed_pct: -2.0
 tools:
   bin_radius_mm: 80
   cup_leak: 0.0

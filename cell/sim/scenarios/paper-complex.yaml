@@ -44,6 +44,7 @@ truth:                     # true minus nominal: what calibration has to find
     direction_deg: 0.8
     tilt_deg: [0.05, -0.03]
     encoder_pct: -0.6      # worn measuring wheel
+    drive_speed_pct: 1.5   # the drive runs the belt 1.5 % faster than its data sheet says
 tools:
   bin_radius_mm: 80
   cup_leak: 0.0
