@@ -18,6 +18,7 @@ _AREAS = (
     "cell.vision.cli",
     "cell.ops_cli",
     "cell.stats_cli",
+    "cell.track.cli",
     "cell.io.modbus_cli",
     "cell.io.robot_cli",
     "cell.bench.scan",

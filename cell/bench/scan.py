@@ -29,12 +29,10 @@ def _burn(stop: "mp.synchronize.Event") -> None:  # type: ignore[name-defined]
 
 
 def make_planner(cfg: Config, n_targets: int) -> Planner:
-    try:
-        from cell.runtime import build_planner
-        return build_planner(cfg, None, synthetic_targets=n_targets)
-    except ImportError:
-        from cell.bench.synthetic import SyntheticPlanner
-        return SyntheticPlanner(cfg, n_targets)
+    """The real belt tracker and scheduler, kept at about ``n_targets`` through ``feed(now)``."""
+    from cell.track.bench import FeedPlanner
+
+    return FeedPlanner(cfg, n_targets)
 
 
 def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt: int = 0,

@@ -71,13 +71,18 @@ class PickJob:
     speed_scale: float = 1.0
     lead_ms: float = 0.0  # aim this far ahead of the object to cancel servo lag
     bin_name: str = ""
+    # Scripted execution (the reference policy): ``script(stage, now, robot)`` gives one move per
+    # stage ("approach", "descend", "grasp", "lift") sent once and waited for, no belt tracking;
+    # ``tick(now)`` gates every transition (the reference polled every 30 ms).
+    script: Callable[[str, int, object], object] | None = None
+    tick: Callable[[int], bool] | None = None
 
 
 @dataclass(frozen=True)
 class PickTuning:
     travel_speed_pct: float = 100.0
     approach_speed_pct: float = 60.0
-    reach_tol_mm: float = 3.0  # position error that counts as "arrived"
+    reach_tol_mm: float = 1.0  # position error that counts as "arrived" (finger margin is ~1-3 mm)
     grasp_tol_mm: float = 2.0
     state_timeout_ms: float = 4000.0
     empty_below_mm: float = 8.0  # finger opening below this = nothing between the fingers
@@ -97,6 +102,8 @@ class PickOutcome:
     grasp_xyz: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     bin_name: str = ""
 
+
+_SCRIPTED = (PickState.APPROACH, PickState.DESCEND, PickState.GRASP)
 
 _FLOW = [
     ("begin", PickState.IDLE, PickState.APPROACH),
@@ -158,6 +165,8 @@ class PickMachine:
         self.phases = {}
         self.failure = None
         self._last_move = None
+        self._sent_stage = ""
+        self._halt_at_ns = 0
         self._grasp_xyz = (math.nan, math.nan, math.nan)
         self._gripper = GripperOut(GripperMode.OPEN, job.opening_mm, 0.0) if job.tool == "gripper" \
             else GripperOut(GripperMode.OPEN, 130.0, 0.0)
@@ -187,6 +196,8 @@ class PickMachine:
             return self._fail(now_ns, PickResult.TIMEOUT, f"{st.value} took longer than {t.state_timeout_ms:g} ms")
         pos = (rb.x, rb.y, rb.z)
         travel = t.travel_speed_pct * job.speed_scale
+        if job.script is not None and st in _SCRIPTED:
+            return self._scripted(st, inp, now_ns)
         if st is PickState.APPROACH:
             if now_ns > job.window_end_ns:
                 return self._fail(now_ns, PickResult.OUT_OF_WINDOW, "the object left the pick window during the approach")
@@ -200,7 +211,7 @@ class PickMachine:
                 return self._fail(now_ns, PickResult.OUT_OF_WINDOW, "the object left the pick window during the descent")
             x, y = job.track(now_ns + int(job.lead_ms * 1e6))
             cmds = self._move(x, y, job.grasp_z, job.yaw_deg, t.approach_speed_pct * job.speed_scale)
-            tx, ty = job.track(now_ns)
+            tx, ty = job.track(rb.t_ns)  # where the object was when the position was sampled
             if abs(rb.z - job.grasp_z) < t.grasp_tol_mm and math.hypot(rb.x - tx, rb.y - ty) < t.reach_tol_mm:
                 self._grasp_xyz = (rb.x, rb.y, rb.z)
                 if job.tool == "gripper":
@@ -266,6 +277,64 @@ class PickMachine:
                 self._finish(now_ns, *self.failure)
             return cmds
         return ()
+
+    # -- scripted (reference policy) --------------------------------------------------------
+    _sent_stage: str = ""
+    _halt_at_ns: int = 0
+
+    def _send_stage(self, stage: str, inp: InputImage, now_ns: int) -> tuple[RobotCommand, ...]:
+        job = self.job
+        assert job is not None and job.script is not None
+        spec = job.script(stage, now_ns, inp.robot)
+        self._sent_stage = stage
+        if spec is None:
+            return ()
+        self._last_move = (spec.x, spec.y, spec.z, spec.r)
+        self._seq += 1
+        halt = getattr(spec, "halt_after_s", None)
+        self._halt_at_ns = now_ns + int(halt * 1e9) if halt else 0
+        return (RobotCommand(RobotOp.MOVE, self._seq, spec.x, spec.y, spec.z, spec.r,
+                             speed_pct=max(0.1, min(100.0, spec.speed_pct)), straight=bool(spec.straight)),)
+
+    def _arrived(self, inp: InputImage) -> bool:
+        m = self._last_move
+        rb = inp.robot
+        return m is not None and not rb.moving and _dist((rb.x, rb.y, rb.z), m[:3]) < self.tuning.reach_tol_mm
+
+    def _scripted(self, st: PickState, inp: InputImage, now_ns: int) -> tuple[RobotCommand, ...]:
+        job = self.job
+        assert job is not None
+        tick = job.tick(now_ns) if job.tick is not None else True
+        if st is PickState.APPROACH:
+            if self._sent_stage != "approach":
+                return self._send_stage("approach", inp, now_ns) if tick else ()
+            if tick and self._arrived(inp):
+                self._enter("arrived", now_ns)
+                return self._send_stage("descend", inp, now_ns)
+            return ()
+        if st is PickState.DESCEND:
+            if self._sent_stage != "descend":
+                return self._send_stage("descend", inp, now_ns) if tick else ()
+            if tick and self._arrived(inp):
+                self._grasp_xyz = (inp.robot.x, inp.robot.y, inp.robot.z)
+                if job.tool == "gripper":
+                    self._gripper = GripperOut(GripperMode.CLOSE, 0.0, job.force_n)
+                else:
+                    self._valve = True
+                self._enter("touched", now_ns)
+                return self._send_stage("grasp", inp, now_ns)
+            return ()
+        # GRASP: the trace move runs while the tool closes; HALT after the close time
+        cmds: tuple[RobotCommand, ...] = ()
+        if self._halt_at_ns and now_ns >= self._halt_at_ns:
+            self._halt_at_ns = 0
+            self._seq += 1
+            cmds = (RobotCommand(RobotOp.HALT, self._seq),)
+        dwell = job.close_ms if job.tool == "gripper" else job.suction_dwell_ms
+        if tick and now_ns - self.entered_ns >= dwell * 1e6 and not self._halt_at_ns:
+            self._last_move = None  # lift from wherever the halt left the robot
+            self._enter("actuated", now_ns)
+        return cmds
 
     # -- internals -----------------------------------------------------------------------
     _refused_before: int | None = None

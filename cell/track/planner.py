@@ -14,7 +14,7 @@ from cell.track.movetime import TrapezoidMoveTime
 from cell.track.params import (
     BeltFrame, RecipeView, ToolGeometry, TrackParams, window_from_frame,
 )
-from cell.track.schedule import PickPlan, pick_job_kwargs
+from cell.track.schedule import PickPlan, Stage, pick_job_kwargs
 from cell.track.tracking import Tracking
 
 # results after which the object may still be on the belt, untouched: worth another try
@@ -107,8 +107,12 @@ class TrackingPlanner:
             return None
         trk.table.assign(plan.target_id)
         self.plan = plan
-        return PickJob(bin_xyz=tuple(bin_.at), **pick_job_kwargs(
-            plan, trk.belt, travel_z=self.cfg.robot.safe_z_mm))
+        kw = pick_job_kwargs(plan, trk.belt, travel_z=self.cfg.robot.safe_z_mm)
+        if not plan.stream:  # the reference policy: one move per stage, waited for, 30 ms ticks
+            policy, belt = trk.policy, trk.belt
+            kw.update(script=lambda stage, now, robot: policy.move_for(plan, Stage(stage), now, belt, robot),
+                      tick=policy.tick_ok)
+        return PickJob(bin_xyz=tuple(bin_.at), **kw)
 
     def finished(self, outcome: Any, now_ns: int) -> None:
         table = self.tracking.table
