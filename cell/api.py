@@ -933,6 +933,20 @@ def devices_connected(status: Mapping[str, Any], required: Sequence[str] = REQUI
                for n in required if n in devices)
 
 
+def stats_from_db(path: Path | str) -> Callable[[], dict[str, Any]]:
+    """A ``stats`` callable over the statistics database (a short-lived connection per call,
+    so it never shares one with the writer thread)."""
+    def stats() -> dict[str, Any]:
+        from cell.stats import connect, summarize
+
+        conn = connect(path)
+        try:
+            return summarize(conn).as_dict()
+        finally:
+            conn.close()
+    return stats
+
+
 class Ops:
     """The service side of a running cell: control API, recipe reload triggers and systemd.
 
@@ -954,6 +968,8 @@ class Ops:
         from cell.sdnotify import Notifier, WatchdogPinger
 
         self.runtime = runtime
+        if stats is None and getattr(getattr(cfg, "paths", None), "stats_db", None) is not None:
+            stats = stats_from_db(cfg.paths.stats_db)
         self.handler = handler if handler is not None else \
             RuntimeHandler(runtime, cfg, on_reload=on_reload, stats=stats)
         if socket_path is None:  # same rule as the clients: $CELL_SOCKET over the configuration

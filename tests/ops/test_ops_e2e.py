@@ -126,7 +126,10 @@ def test_attach_ops_on_runtime(short_tmp, monkeypatch):
     monkeypatch.setenv("NOTIFY_SOCKET", str(short_tmp / "notify"))
     monkeypatch.setenv("WATCHDOG_USEC", "100000")
     monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    import dataclasses
+
     cfg = load_config(REPO / "cell.yaml")
+    cfg = dataclasses.replace(cfg, paths=dataclasses.replace(cfg.paths, stats_db=short_tmp / "s.db"))
     rt = CellRuntime(cfg, SimIOPlant(cfg), build_controller(cfg, None, synthetic=True))
     old = signal.getsignal(signal.SIGHUP)
     from cell.api import attach_ops
@@ -143,6 +146,8 @@ def test_attach_ops_on_runtime(short_tmp, monkeypatch):
                        cl.call("status").get("last_refusal", {}).get("reason", ""),
                        what="the refusal from step in the status")
             cl.call("start")
+            stats = cl.call("stats")  # from the statistics database (empty here)
+            assert stats["attempted"] == 0 and "by_category" in stats
         wait_until(lambda: "STATUS=run" in dg.snapshot(), what="STATUS=run")
     finally:
         rt.engine.request_stop()
