@@ -88,6 +88,8 @@ def add_sim_default_run(sim: argparse.ArgumentParser, sim_sub: argparse._SubPars
         return False
     sim_sub.required = False
     _run_parser(sim)
+    if sim.epilog is None:
+        sim.epilog = "Without SIMCOMMAND: the live simulator (the options above; the same as `cell sim run`)."
     return True
 
 
