@@ -270,6 +270,12 @@ def calibrate(images: Iterable[tuple[str, np.ndarray]], spec: BoardSpec | None =
         warnings.append(f"the board images cover {cov * 100:.0f} % of the field of view"
                         f"{'' if corners_hit else ' and miss an image corner'}: distortion near the edges is "
                         f"extrapolated — add images with the board near the edges and corners")
+    normals = np.array([cv2.Rodrigues(rv)[0][:, 2] for rv in rvecs])
+    spread = float(np.degrees(np.arccos(np.clip(np.min(normals @ normals.T), -1.0, 1.0))))
+    if spread < 5.0:
+        warnings.append(f"all board images are within {spread:.1f}° of parallel: the focal length and distortion are "
+                        f"weakly determined (the belt-plane map is still fine); for reliable intrinsics tilt the "
+                        f"board (prop up one edge) in three or more images")
     if rms > 1.0:
         warnings.append(f"overall reprojection error {rms:.2f} px is high (> 1 px)")
     return CameraCalibration(model, reports, cov, warnings)
