@@ -195,8 +195,8 @@ class World:
             if f.duration_s > 0 and (self.geometry.belt_start_x - self._feed_bx) > f.duration_s * self.scenario.belt_speed_mm_s:
                 return
             batch = self._make_stream(20)
-        batch.sort(key=lambda o: -o.bx)
-        self._pending.extend(batch)
+        # keep the queue in belt order (an object pushed upstream may pass a later batch's)
+        self._pending = deque(sorted([*self._pending, *batch], key=lambda o: -o.bx))
 
     def _labels(self, n: int) -> list[str]:
         mix = self.scenario.mix
@@ -230,11 +230,18 @@ class World:
                 obj.base_z = other.height * 0.8
                 obj.under = other.oid
             return
+        def clear() -> bool:
+            return all(math.hypot(o.bx - obj.bx, o.y - obj.y) >= r_new + 0.25 * (o.length + o.width)
+                       for o in placed if not o.distractor)
+
         for _ in range(40):
             obj.bx = float(rng.uniform(x_lo, x_hi))
             obj.y = float(rng.uniform(-half, half))
-            if all(math.hypot(o.bx - obj.bx, o.y - obj.y) >= r_new + 0.25 * (o.length + o.width)
-                   for o in placed if not o.distractor):
+            if clear():
+                return
+        for _ in range(100):  # no room across the belt: it arrives a little later (upstream)
+            obj.bx -= 20.0
+            if clear():
                 return
 
     def _distractors(self, x_lo: float, x_hi: float) -> list[WasteObject]:
