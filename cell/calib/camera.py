@@ -195,7 +195,7 @@ def detect_corners(gray: np.ndarray, spec: BoardSpec | None = None, blur_px: flo
     return Detection(True, corners, method, "", rough)
 
 
-def _coverage(all_corners: list[np.ndarray], size: tuple[int, int], cells: tuple[int, int] = (8, 6)) -> tuple[float, bool]:
+def coverage_of(all_corners: list[np.ndarray], size: tuple[int, int], cells: tuple[int, int] = (8, 6)) -> tuple[float, bool]:
     w, h = size
     hit = np.zeros((cells[1], cells[0]), bool)
     for c in all_corners:
@@ -264,7 +264,7 @@ def calibrate(images: Iterable[tuple[str, np.ndarray]], spec: BoardSpec | None =
         found = [f for k, f in enumerate(found) if k not in bad]
     R, _ = cv2.Rodrigues(rvecs[-1])
     model = CameraModel(K, np.ravel(dist), size, R, np.ravel(tvecs[-1]).astype(float), float(rms))
-    cov, corners_hit = _coverage([c for _i, c in found], size)
+    cov, corners_hit = coverage_of([c for _i, c in found], size)
     warnings = []
     if cov < 0.7 or not corners_hit:
         warnings.append(f"the board images cover {cov * 100:.0f} % of the field of view"
