@@ -1,0 +1,204 @@
+"""Lockstep mode: the simulated plant and the real controller in one process, on a virtual clock.
+
+The world, robot model and Modbus plant of :mod:`cell.sim.lockstep_world` advance to each
+scan's ``now``; the controller sees them only as a driver would: the plant's sensor values
+(:meth:`Plant.sense`), the robot position sampled at the driver's poll rate with repeatability
+noise, frames rendered through the *true* camera and run through the real detector and target
+filter (with the *calibrated* camera model).  Robot moves pass the driver's workspace check
+(refusals counted) and then the robot server's own rules.  Fixed seed, deterministic.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from cell.config import Config
+from cell.control import Controller
+from cell.image import (Command, CommandKind, Detection, Health, InputImage, OutputImage, RobotIn, RobotOp,
+                        SafetyIn, VisionIn)
+from cell.kin.fromconfig import workspace_from
+from cell.sim.lockstep_world import LockstepPlant
+from cell.sim.scenario import Scenario
+from cell.track.planner import TrackingPlanner
+
+MS = 1_000_000
+
+
+@dataclass
+class RobotLink:
+    """The robot driver's behaviour on a virtual clock: workspace guard, poll-rate positions."""
+
+    robot: Any  # cell.sim.robot_model.RobotModel
+    workspace: Any  # cell.kin.workspace.Workspace
+    poll_ns: int
+    refused: int = 0
+    errors: int = 0
+    last_error: str = ""
+    acked: int = 0
+    _sample: RobotIn = field(default_factory=RobotIn)
+    _next_poll: int = 0
+
+    def apply(self, cmds: tuple, now: int) -> None:
+        for c in cmds:
+            if c.op is RobotOp.HALT:
+                self.robot.halt()
+            elif c.op is RobotOp.MOVE:
+                why = self.workspace.check(c.x, c.y, c.z, c.r)
+                if why is not None:
+                    self.refused += 1
+                    self.last_error = f"refused: {why}"
+                    continue
+                self.robot.configure(speed=max(1, round(c.speed_pct)), accel=round(c.accel_pct),
+                                     decel=round(c.decel_pct), scurve=c.scurve, straight=c.straight)
+                res = self.robot.move(c.x, c.y, c.z, c.r)
+                if not res.ok:
+                    self.errors += 1
+                    self.last_error = f"error_reply: {res.reason}"
+            self.acked = c.seq
+
+    def read(self, now: int) -> RobotIn:
+        if now >= self._next_poll:
+            self._next_poll = now + self.poll_ns
+            x, y, z, r = self.robot.reported_pose()
+            self._sample = RobotIn(x, y, z, r, now, self.robot.moving, True, self.acked, self.refused,
+                                   self.errors, self.last_error, Health.OK)
+        elif self._sample.acked_seq != self.acked or self._sample.refused != self.refused:
+            self._sample = replace(self._sample, acked_seq=self.acked, refused=self.refused, errors=self.errors,
+                                   last_error=self.last_error)
+        return self._sample
+
+
+class InlineVision:
+    """The vision worker's pipeline, run inline on the frames the world delivers."""
+
+    def __init__(self, cfg: Config, calibration: Any, detector: str, processing_ms: float):
+        from cell.vision.filter import FilterConfig, TargetFilter
+
+        self.detector = make_detector(cfg, detector)
+        cam = calibration.camera
+        R, t = np.asarray(cam.R, float), np.asarray(cam.t, float).ravel()
+        centre = -R.T @ t
+        theta_deg = math.degrees(calibration.result.theta)
+        from cell.vision.planemap import CameraPlane
+
+        plane = CameraPlane.of(cam.K, cam.dist, R, centre)
+        self.filter = TargetFilter(FilterConfig(belt_direction_deg=theta_deg,
+                                                camera_centre_mm=(float(centre[0]), float(centre[1]),
+                                                                  abs(float(centre[2]))),
+                                                min_confidence=cfg.vision.min_confidence), plane)
+        self.delay_ns = int(processing_ms * MS)
+        self.pending: list[tuple[int, tuple[Detection, ...]]] = []
+        self.frames = 0
+        self.infer_s = 0.0
+
+    def feed(self, frames: list, now: int) -> None:
+        for fr in frames:
+            t0 = time.perf_counter()
+            raws = self.detector.detect(fr.image)
+            dets = self.filter.update(raws, fr.t_exposure_ns, fr.image.shape)
+            self.infer_s += time.perf_counter() - t0
+            self.frames += 1
+            if dets:
+                self.pending.append((now + self.delay_ns, tuple(dets)))
+
+    def ready(self, now: int) -> tuple[Detection, ...]:
+        out: list[Detection] = []
+        while self.pending and self.pending[0][0] <= now:
+            out.extend(self.pending.pop(0)[1])
+        return tuple(out)
+
+
+def make_detector(cfg: Config, kind: str) -> Any:
+    if kind == "onnx":
+        from cell.vision.detect_onnx import OnnxDetector
+
+        from cell.vision import models as _m  # noqa: F401 - the package's model folder
+        import importlib.resources as ir
+
+        model = cfg.vision.model or str(ir.files("cell.vision") / "models" / "sim-yolo.onnx")
+        return OnnxDetector(model, threads=max(1, cfg.vision.threads))
+    from cell.vision.detect_classical import ClassicalDetector
+
+    return ClassicalDetector()
+
+
+def sim_config(cfg: Config, scenario: Scenario, policy: str | None) -> Config:
+    """The controller's configuration for a scenario: belt setpoint for its speed, the policy."""
+    max_speed = 500.0  # the reference drive: 30 m/min at 100 %
+    belt = replace(cfg.belt, nominal_speed_mm_s=scenario.belt_speed_mm_s,
+                   speed_pct=100.0 * scenario.belt_speed_mm_s / max_speed)
+    out = replace(cfg, belt=belt)
+    if policy:
+        out = replace(out, policy=replace(cfg.policy, name=policy))
+    return out
+
+
+@dataclass
+class LockstepRun:
+    scans: int
+    sim_s: float
+    wall_s: float
+    refused: int
+    robot_errors: int
+    frames: int
+    vision_s: float
+    controller: Controller
+    plant: LockstepPlant
+    events: list = field(default_factory=list)
+
+
+class LockstepCell:
+    def __init__(self, cfg: Config, scenario: Scenario, calibration: Any, *, seed: int | None = None,
+                 policy: str | None = None, detector: str = "classical", processing_ms: float = 20.0,
+                 keep_events: bool = False):
+        self.cfg = sim_config(cfg, scenario, policy)
+        self.scenario = scenario
+        self.sim = LockstepPlant.build(scenario, seed=seed, render=True, start_belt=False)
+        self.ctl = Controller(self.cfg, TrackingPlanner(self.cfg, calibration.result), calibrated=True)
+        rdev = next(d for d in self.cfg.devices.values() if d.kind == "robot")
+        self.link = RobotLink(self.sim.robot, workspace_from(self.cfg.robot), int(1e9 / rdev.poll_hz))
+        self.vision = InlineVision(self.cfg, calibration, detector, processing_ms)
+        self.period = self.cfg.period_ns
+        self.now = 0
+        self.scans = 0
+        self.keep_events = keep_events
+        self.events: list = []
+
+    def read(self, now: int) -> InputImage:
+        enc, conv, grip, vac = self.sim.plant.sense(now)
+        self.vision.feed(self.sim.world.poll_frames(), now)
+        return InputImage(encoder=enc, conveyor=conv, gripper=grip, vacuum=vac, robot=self.link.read(now),
+                          safety=SafetyIn(False, True, now, Health.OK),
+                          vision=VisionIn(True, self.vision.frames, 0, 0, now, Health.OK),
+                          detections=self.vision.ready(now))
+
+    def write(self, out: OutputImage, now: int) -> None:
+        self.sim.plant.actuate(out.conveyor, out.gripper, out.valve_on)
+        if out.robot:
+            self.link.apply(out.robot, now)
+        if self.keep_events and out.events:
+            self.events.extend(out.events)
+
+    def run(self, seconds: float, on_events: Any = None) -> LockstepRun:
+        wall0 = time.perf_counter()
+        end = self.now + int(seconds * 1e9)
+        first = self.scans == 0
+        while self.now < end:
+            self.now += self.period
+            self.sim.advance(self.now)
+            inp = self.read(self.now)
+            if first:
+                inp = replace(inp, commands=(Command(CommandKind.START),))
+                first = False
+            out = self.ctl.step(inp, self.now)
+            self.write(out, self.now)
+            if on_events is not None and out.events:
+                on_events(out.events)
+            self.scans += 1
+        return LockstepRun(self.scans, self.now / 1e9, time.perf_counter() - wall0, self.link.refused,
+                           self.link.errors, self.vision.frames, self.vision.infer_s, self.ctl, self.sim,
+                           self.events)

@@ -1,0 +1,138 @@
+"""The three HECE-IC steps, run in the simulator the way an operator runs them on the cell.
+
+1. the board is laid on the belt at many poses under the camera and photographed (rendered
+   through the true camera); the last pose stays: encoder E0;
+2. the belt carries it until marker 1 reaches the upstream line; the four markers are
+   touched (simulated human alignment noise, paper Table II): E1;
+3. the belt carries it on to the downstream line; marker 1 (or all four) is touched: E2.
+
+The controller-side code then does what ``cell calibrate`` does: Zhang's camera calibration,
+the touch solve, the calibration file.  Only :func:`chain_error` (the benchmark's judge) looks
+at the simulator's truth.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from cell.calib.board import BoardSpec
+from cell.calib.calfile import CalibFile
+from cell.calib.camera import calibrate
+from cell.calib.solve import Touches, solve
+from cell.sim.lockstep_world import LockstepPlant
+from cell.sim.scenario import Scenario
+
+MS = 1_000_000
+MARKERS = np.array([(-10.0, -10.0, 0.0), (190.0, -10.0, 0.0), (-10.0, 130.0, 0.0), (190.0, 130.0, 0.0)])
+UPSTREAM_X_W = 790.0  # the lines marked on the belt frame (world x), see cell/sim/scenario.py
+DOWNSTREAM_X_W = 1540.0
+
+# board origin (first inner corner) positions and yaws for step 1, spread over the field of view
+_POSES = [(-280, -70, 3), (-90, -75, -4), (95, -70, 5), (-285, 80, -6), (-95, 85, 2), (100, 80, -3),
+          (-280, 200, 4), (-90, 205, -2), (100, 195, 6), (-170, 40, 28), (-30, 60, -25), (-100, 70, 0)]
+
+
+@dataclass
+class SimCalibration:
+    calib: CalibFile
+    touches: Touches
+    camera_rms_px: float
+    images_used: int
+
+
+def _frame(sim: LockstepPlant, t: int) -> tuple[np.ndarray, int]:
+    """Wait for the next delivered frame (the belt is still)."""
+    step = 20 * MS
+    for _ in range(200):
+        t += step
+        sim.advance(t)
+        frames = sim.world.poll_frames()
+        if frames:
+            return frames[-1].image, t
+    raise RuntimeError("the simulated camera delivered no frame")
+
+
+def _run_belt_until(sim: LockstepPlant, t: int, marker_x_w: float, speed_pct: float) -> int:
+    plant, world = sim.plant, sim.world
+    plant.write("conveyor", "setpoint", speed_pct)
+    plant.write("conveyor", "command", "run_forward")
+    while True:
+        t += 2 * MS
+        sim.advance(t)
+        x = world.board.to_world(MARKERS[:1, :2], world.travel)[0, 0]
+        if x >= marker_x_w:
+            break
+    plant.write("conveyor", "command", "stop")
+    for _ in range(500):  # let the drive ramp down
+        t += 2 * MS
+        sim.advance(t)
+        if abs(plant.belt_speed_mm_s) < 1e-6:
+            break
+    t += 200 * MS
+    sim.advance(t)
+    return t
+
+
+def run_sim_calibration(scenario: Scenario, seed: int, *, downstream_touches: int = 1, noise: str | None = None,
+                        method: str = "joint", speed_pct: float = 20.8) -> SimCalibration:
+    sim = LockstepPlant.build(scenario, seed=seed, render=True, start_belt=False, spawn=False)
+    world = sim.world
+    t = 0
+    images = []
+    for i, (x, y, yaw) in enumerate(_POSES):
+        world.place_board(float(x), float(y), float(yaw))
+        img, t = _frame(sim, t)
+        images.append((f"sim-{i:02d}", img))
+    cam = calibrate(images, BoardSpec())
+    e0 = sim.plant.sense(t)[0].count
+    t = _run_belt_until(sim, t, UPSTREAM_X_W, speed_pct)
+    up = np.array([world.jog_target(n, noise) for n in (1, 2, 3, 4)])
+    e1 = sim.plant.sense(t)[0].count
+    t = _run_belt_until(sim, t, DOWNSTREAM_X_W, speed_pct)
+    idx = [1] if downstream_touches == 1 else [1, 2, 3, 4]
+    down = np.array([world.jog_target(n, noise) for n in idx])
+    e2 = sim.plant.sense(t)[0].count
+    touches = Touches(up_board=MARKERS, up_robot=up, down_board=MARKERS[[i - 1 for i in idx]], down_robot=down,
+                      e0=e0, e1=e1, e2=e2)
+    result = solve(touches, method)
+    rms = float(np.mean([r.reproj_rms_px for r in cam.images if r.accepted]))
+    calib = CalibFile(result, cam.model, inputs={"source": f"simulator {scenario.name} seed {seed}",
+                                                 "e0": e0, "e1": e1, "e2": e2})
+    return SimCalibration(calib, touches, rms, sum(1 for r in cam.images if r.accepted))
+
+
+def chain_error(calib: CalibFile, scenario: Scenario, grid_step_mm: float = 50.0) -> dict[str, Any]:
+    """Judge (truth side): pixels over the whole pick window → robot frame, vs the true point.
+
+    A belt point seen at pixel (u, v) when the encoder read E is carried by the chain to where
+    the belt has moved it when the encoder reads E'; the simulator knows where that point truly
+    is.  The grid spans the pick window along the belt and the belt's width.
+    """
+    g = scenario.truth
+    cam = calib.camera
+    res = calib.result
+    from cell.sim.camera import CameraModel as TrueCamera
+
+    true_cam = TrueCamera(g.camera)
+    ke_true = 1.0 / g.counts_per_mm
+    errs = []
+    half = scenario.belt_width_mm / 2 - 40
+    for y_w in np.arange(-half, half + 1e-9, grid_step_mm):
+        for x_w in np.arange(-250.0, 251.0, grid_step_mm):  # a belt point in the camera's view
+            uv = true_cam.project(np.array([[x_w, y_w, 0.0]]))[0]
+            if not (0 <= uv[0] < g.camera.width and 0 <= uv[1] < g.camera.height):
+                continue
+            for travel in np.arange(UPSTREAM_X_W - x_w, DOWNSTREAM_X_W - x_w + 1e-9, 150.0):
+                counts = travel / ke_true
+                board = cam.pixel_to_board(np.array([uv]))[0]
+                p = res.predict(np.array([[board[0], board[1], 0.0]]), res.Ke * counts)[0]
+                truth = g.to_robot(np.array([x_w + travel, y_w, 0.0]))
+                if not (UPSTREAM_X_W <= x_w + travel <= DOWNSTREAM_X_W):
+                    continue
+                errs.append(float(np.linalg.norm(p[:3] - truth)))
+    a = np.array(errs)
+    return {"points": int(a.size), "mean_mm": float(a.mean()), "max_mm": float(a.max()),
+            "p95_mm": float(np.percentile(a, 95))}
