@@ -15,8 +15,9 @@ Two levels:
 
 Clock: every timestamp is ``time.monotonic_ns()``, the controller's clock too (one host).  The
 peers' servers also advance the plant / robot to "now" on each request, so a driver sample is
-exact to its request time whatever the loop is doing; rendering a frame (~25 ms at 800x600)
-delays only the world's catch-up, never an answer.
+exact to its request time whatever the loop is doing.  Frames are drawn on their own thread
+(:class:`ThreadedRenderer`, from a copy of the scene taken at the exposure), so rendering
+(~10-30 ms at 800x600) does not hold up the world's 2 ms steps either.
 
 Nothing of the truth leaves through the sockets; :meth:`LiveSim.write_truth` writes the truth
 log for benchmarks at exit.
@@ -26,6 +27,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -222,6 +224,7 @@ class LiveOptions:
     frames: Address = ("127.0.0.1", 43100)
     render_on_demand: bool = True  # render only while a frame client is connected (saves ~30 % CPU)
     truth_path: str = ""  # stream the truth log here as records arrive (survives a crash)
+    threaded_render: bool = True  # draw frames on their own thread, off the real-time loop
 
 
 class _Servers:
@@ -304,8 +307,87 @@ class LiveDevices:
 class FrameStats:
     rendered: int = 0
     published: int = 0
+    skipped: int = 0  # exposures not rendered because the render thread was behind
     last_exposure_ns: int = 0
     render_s: list[float] = field(default_factory=list)
+
+
+class _WorldView:
+    """What the renderer reads of the world, copied at the exposure (objects are small dataclasses)."""
+
+    def __init__(self, world: object, travel: float | None):
+        import copy
+        self.travel = world.travel if travel is None else travel  # type: ignore[attr-defined]
+        board = world.board  # type: ignore[attr-defined]
+        self.board = copy.copy(board) if board is not None else None
+        self.objects = [copy.copy(o) for o in world.objects]  # type: ignore[attr-defined]
+        self.belt_speed_mm_s = world.belt_speed_mm_s  # type: ignore[attr-defined]
+
+
+class _PendingImage:
+    """Stands in for a frame's image until the render thread has drawn it."""
+
+    __slots__ = ("done", "image", "error")
+
+    def __init__(self) -> None:
+        self.done = threading.Event()
+        self.image = None
+        self.error = ""
+
+
+class ThreadedRenderer:
+    """Takes the camera's renderer off the real-time loop: ``render`` snapshots the world at the
+    exposure (microseconds) and returns a :class:`_PendingImage`; one thread draws them in order.
+    The camera's own exposure, latency and jitter logic is untouched.  The renderer gets its own
+    noise stream (it shared the camera's, whose jitter draws now happen on the loop thread), so
+    frames equal inline ones up to the sensor noise.  When the thread is ``max_backlog`` frames
+    behind (a starved CPU), new exposures are skipped rather than queued."""
+
+    def __init__(self, renderer: object, stats: FrameStats, max_backlog: int = 2, seed: int = 0):
+        import queue
+
+        import numpy as np
+        self.inner = renderer
+        if hasattr(renderer, "rng"):
+            renderer.rng = np.random.default_rng([int(seed), 0x5E4D])  # type: ignore[attr-defined]
+        self.stats = stats
+        self.max_backlog = max_backlog
+        self._q: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="sim render", daemon=True)
+        self._thread.start()
+
+    def render(self, world: object, t_ns: int, travel: float | None = None) -> _PendingImage:
+        p = _PendingImage()
+        if self._q.qsize() >= self.max_backlog:
+            p.error = "skipped"
+            p.done.set()
+            self.stats.skipped += 1
+            return p
+        self._q.put((_WorldView(world, travel), t_ns, p))
+        return p
+
+    def _run(self) -> None:
+        while True:
+            job = self._q.get()
+            if job is None:
+                return
+            view, t_ns, p = job
+            t = time.perf_counter()
+            try:
+                p.image = self.inner.render(view, t_ns, view.travel)  # type: ignore[attr-defined]
+                self.stats.rendered += 1
+            except Exception as e:  # reported with the frame; the loop goes on
+                p.error = f"{type(e).__name__}: {e}"
+            if len(self.stats.render_s) < 10000:
+                self.stats.render_s.append(time.perf_counter() - t)
+            p.done.set()
+
+    def close(self) -> None:
+        self._q.put(None)
+        self._thread.join(5.0)
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.inner, name)
 
 
 class LiveSim:
@@ -326,6 +408,11 @@ class LiveSim:
         self._servers = _Servers(self.plant, self.robot, self.opt)
         self.frame_server = FrameServer(self.opt.frames)
         self.frame_stats = FrameStats()
+        self._renderer: ThreadedRenderer | None = None
+        self._pending: deque = deque()  # delivered frames whose image is still being drawn
+        if self.world.camera is not None and self.opt.threaded_render:
+            self._renderer = ThreadedRenderer(self.world.camera.renderer, self.frame_stats, seed=self.world.seed)
+            self.world.camera.renderer = self._renderer
         self._world_lock = threading.Lock()  # the loop steps the world; write_truth reads it
         self._truth_file = None
         if self.opt.truth_path:
@@ -345,13 +432,25 @@ class LiveSim:
             n0 = cam.seq if cam is not None else 0
             t = time.perf_counter()
             self.lp.advance(now)
-            if self.world.camera is not None and self.world.camera.seq != n0:
-                self.frame_stats.rendered += self.world.camera.seq - n0
+            if self._renderer is None and cam is not None and cam.seq != n0:  # inline rendering
+                self.frame_stats.rendered += cam.seq - n0
                 if len(self.frame_stats.render_s) < 10000:
                     self.frame_stats.render_s.append(time.perf_counter() - t)
-            frames = self.world.poll_frames()
-        for f in frames:  # delivered: their latency (and jitter) has passed on the world clock
-            self.frame_server.publish(f.image, f.t_exposure_ns, f.seq)
+            self._pending.extend(self.world.poll_frames())
+        # delivered: their latency (and jitter) has passed on the world clock; in exposure order
+        while self._pending:
+            f = self._pending[0]
+            img = f.image
+            if isinstance(img, _PendingImage):
+                if not img.done.is_set():
+                    break  # still being drawn: later frames wait behind it
+                self._pending.popleft()
+                if img.image is None:
+                    continue  # skipped or failed (counted)
+                img = img.image
+            else:
+                self._pending.popleft()
+            self.frame_server.publish(img, f.t_exposure_ns, f.seq)
             self.frame_stats.published += 1
             self.frame_stats.last_exposure_ns = f.t_exposure_ns
 
@@ -380,6 +479,8 @@ class LiveSim:
 
     def stop(self) -> None:
         self.loop.stop()
+        if self._renderer is not None:
+            self._renderer.close()
         self.frame_server.stop()
         self._servers.stop()
         with self._world_lock:
@@ -414,7 +515,7 @@ class LiveSim:
                 "loop_errors": s.errors, "last_error": s.last_error,
                 "spawned": spawned, "frames_rendered": self.frame_stats.rendered, "frames_published": self.frame_stats.published,
                 "render_ms_p50": round(1e3 * rs[len(rs) // 2], 2) if rs else None,
-                "frame_link": self.frame_server.stats(), "objects_on_belt": on_belt, "sim_t_s": t_s}
+                "frames_skipped": self.frame_stats.skipped, "frame_link": self.frame_server.stats(), "objects_on_belt": on_belt, "sim_t_s": t_s}
 
     def __enter__(self) -> "LiveSim":
         self.start()
