@@ -8,8 +8,9 @@ Gripper (two fingers closing along the tool's x axis, ``r + rotation_deg`` in th
   an object, the fingers must *straddle* it: half the opening must exceed the object's half extent
   along the closing axis plus the TCP's offset along that axis, else a finger lands on the object,
   nudges it and the grasp fails;
-* the fingertips must be at least ``min(grip_depth, 0.4·height)`` below the object's top (and not
-  in the belt) or they close on air / only pinch the rim;
+* the fingertips must be at least ``min(grip_depth, 0.4·height)`` below the object's top or they
+  close on air / only pinch the rim, and not more than ``belt_press_mm`` into the belt (the true
+  belt surface, which calibration must find, is not the robot server's -970 refusal plane);
 * at contact (fingers reach the object's extent) the error *across* the closing axis, along the
   object, must be within an object-dependent limit (bottle body 35 % of its length, fruit 30 % of
   its diameter, boxes half their length less a pad) or the object squeezes out;
@@ -70,6 +71,7 @@ class ToolSpec:
     finger_speed_mm_s: float = 200.0
     pad_mm: float = 20.0
     grip_depth_mm: float = 10.0
+    belt_press_mm: float = 1.5  # fingertips may dent the belt this much, no more
     clearance_mm: float = 1.0
     stiffness_n_mm: float = 8.0  # squeeze of a held object per N of force
     cup_radius_mm: float = 15.0
@@ -252,6 +254,11 @@ class ToolPhysics:
                       err_yaw_deg=_yaw_err(obj.yaw, ga + 90.0, obj), depth_mm=depth,
                       force_n=cmd.gripper_force_n)
         obj.attempts += 1
+        if gz < -sp.belt_press_mm:
+            att.result = "hit_belt"  # fingertips driven into the belt: they scrape, nothing is gripped
+            world.nudge(obj, ca, sa, e_a, self.rng)
+            world.log_attempt(att)
+            return
         if abs(e_a) + w / 2 > self.opening / 2 - sp.clearance_mm:
             if abs(e_a) - w / 2 < self.opening / 2 + 8.0:
                 att.result = "collision"  # a finger came down on the object and pushed it

@@ -216,3 +216,11 @@ def test_an_object_with_another_on_top_cannot_be_gripped():
     top.under = low.oid
     grip(w, low, 100.0, 13.0, across=-50.0)
     assert results(w) == ["covered"]
+
+
+def test_fingertips_driven_into_the_belt_grip_nothing():
+    w = still_world()
+    obj = put(w, "metal_can", width=66.0, length=115.0, height=65.0)
+    grip(w, obj, 74.0, 13.0, depth=65.0 + 4.0)  # 4 mm below the belt surface
+    assert results(w) == ["hit_belt"]
+    assert w.tool_sensors().finger_mm < 2.0
