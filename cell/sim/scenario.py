@@ -76,6 +76,8 @@ def homogeneous(R: np.ndarray, t: np.ndarray | tuple[float, ...]) -> np.ndarray:
 NOMINAL_ROBOT_YAW_DEG = -60.0
 NOMINAL_ROBOT_T = (-530.5375, 1038.9290, -967.0)  # S (1165, 0, 0) -> R (51.96, 30, -967)
 NOMINAL_COUNTS_PER_MM = 1024.0 / 200.0  # 1024 counts per 200 mm wheel turn
+UPSTREAM_LINE_X_S = 790.0  # the operator's marks on the structure (hardware.md L1, L1 + L2)
+DOWNSTREAM_LINE_X_S = 1540.0
 BINS_R = ((-473.0, 96.0, -810.0), (-344.0, -107.0, -810.0), (-236.0, -310.0, -810.0),
           (-131.0, -485.0, -810.0))
 

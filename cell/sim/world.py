@@ -436,5 +436,14 @@ class World:
         p = self.board.to_world(np.array([Board.MARKERS[marker - 1]]), self.travel)[0]
         return float(p[0]), float(p[1])
 
+    def travel_to_line(self, marker: int = 1, line: str = "upstream") -> float:
+        """Belt travel (mm) until board marker ``marker`` reaches the upstream/downstream line
+        marked on the cell structure (simulated operator side; negative = already past it)."""
+        from cell.sim.scenario import DOWNSTREAM_LINE_X_S, UPSTREAM_LINE_X_S
+        L = UPSTREAM_LINE_X_S if line == "upstream" else DOWNSTREAM_LINE_X_S
+        x, y = self.marker_world(marker)
+        d = math.radians(self.scenario.perturbation.belt_direction_deg)
+        return (L + math.sin(d) * y) / math.cos(d) - x
+
     def visible_objects(self) -> list[WasteObject]:
         return [o for o in self.objects if o.state == "belt"]

@@ -160,3 +160,14 @@ def test_oracle_with_perfect_knowledge_sorts_most_of_the_clean_feed():
     r = bench_world("paper-clean", seconds=70.0, oracle=True, step_ms=2.0)
     assert r["objects_done"] >= 10
     assert r["oracle_success_rate"] >= 0.75
+
+
+def test_travel_to_the_upstream_line_brings_marker_1_there():
+    from cell.sim.scenario import UPSTREAM_LINE_X_S, rot_z
+    w = World(by_name("paper-clean"), belt=ConstantBelt(100.0), spawn=False)
+    w.place_board(-100.0, -50.0, 10.0)
+    d = w.travel_to_line(1, "upstream")
+    w.advance(int(d / 100.0 * NS))
+    x, y = w.marker_world(1)
+    p_s = rot_z(w.scenario.perturbation.belt_direction_deg) @ np.array([x, y, 0.0])
+    assert abs(p_s[0] - UPSTREAM_LINE_X_S) < 0.2
