@@ -7,7 +7,6 @@ never before the previous frame (a camera's transport keeps order).
 """
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING

@@ -51,7 +51,6 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
 
 def _frame(args: argparse.Namespace) -> int:
     import cv2
-    import numpy as np
 
     from cell.sim.scenario import by_name
     from cell.sim.world import World

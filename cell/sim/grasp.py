@@ -31,7 +31,7 @@ its squeeze, the vacuum sensor reads the cup's pressure (negative = vacuum) with
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np

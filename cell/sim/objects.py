@@ -11,7 +11,7 @@ bound is where glass cracks or fruit bruises.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

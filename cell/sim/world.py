@@ -22,7 +22,7 @@ from typing import Protocol
 import numpy as np
 
 from cell.sim.grasp import Attempt, ToolCommand, ToolPhysics, ToolPose, ToolSensors, ToolSpec
-from cell.sim.objects import CATEGORIES, WasteObject, sample_object
+from cell.sim.objects import WasteObject, sample_object
 from cell.sim.scenario import Geometry, Scenario, touch_noise
 from cell.sim.truth import Truth
 

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import math
 
-from cell.sim.grasp import ToolCommand
 from tests.sim.helpers import cup_pose_over, gripper_pose_over, lift, put, run, still_world
 
 
