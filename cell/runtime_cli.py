@@ -65,12 +65,44 @@ def cmd_run(args: argparse.Namespace) -> int:
             ctl = build_controller(cfg, None, synthetic=True)
             rt = CellRuntime(cfg, SimIOPlant(cfg), ctl, record=record,
                              header={"config": cfg, "calibration": None, "synthetic": True})
+    # a 5 ms GIL switch interval would let a busy API or driver thread delay a scan
+    sys.setswitchinterval(0.0005)
+    writer = _stats_writer(cfg, rt)
+    ops = None
+    if not args.no_api:
+        from cell.api import attach_ops
+        ops = attach_ops(rt, cfg, on_reload=lambda recipes: _stage_recipes(rt, recipes))
     if args.start:
         rt.submit(CommandKind.START)
-    stats = rt.run(duration_s=args.seconds)
+    try:
+        stats = rt.run(duration_s=args.seconds)
+    finally:
+        if ops is not None:
+            ops.close()
+        if writer is not None:
+            writer.close()
     if args.summary:
         print(json.dumps({"status": rt.status(), "scan": stats.as_dict()}, default=str))
     return 0
+
+
+def _stats_writer(cfg: Config, rt: CellRuntime):  # noqa: ANN202
+    """Every pick and every target into SQLite, off the scan (the event sink's thread)."""
+    from cell.stats import StatsWriter
+
+    try:
+        writer = StatsWriter(cfg.paths.stats_db).start()
+    except OSError as exc:
+        rt.log.error("stats.unavailable", path=str(cfg.paths.stats_db), error=str(exc))
+        return None
+    rt.sink.handlers.append(lambda ev: writer.submit(ev) if ev.name in ("pick.done", "target.gone") else None)
+    return writer
+
+
+def _stage_recipes(rt: CellRuntime, recipes: tuple) -> int:
+    """A validated recipe set: applied by step at the next pick boundary (recorded as a command)."""
+    rt.ctl.pending_recipes = tuple(recipes)
+    return rt.submit(CommandKind.RELOAD, str(len(recipes)))
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -102,6 +134,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--start", action="store_true", help="start sorting at once (else wait for `cell start`)")
     p.add_argument("--record", default="", help="record every scan to this file for `cell replay`")
     p.add_argument("--summary", action="store_true", help="print a JSON status summary at exit")
+    p.add_argument("--no-api", action="store_true", help="do not open the control socket")
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=cmd_run)
 
