@@ -214,7 +214,7 @@ def _run(args: argparse.Namespace, sigs: _Signals) -> int:
     opt.truth_path = args.truth
     try:
         live = LiveSim(args.scenario, opt, render=not args.no_render, seed=args.seed)
-    except (ConfigError, FileNotFoundError, KeyError, ValueError) as e:
+    except (ConfigError, OSError, KeyError, ValueError) as e:  # OSError: no such scenario, bad --truth path
         if isinstance(e, ConfigError):
             raise
         print(f"cell sim run: {e}", file=sys.stderr)
@@ -222,6 +222,7 @@ def _run(args: argparse.Namespace, sigs: _Signals) -> int:
     try:
         addr = live.start()
     except OSError as e:
+        live.stop()
         print(f"cell sim run: cannot listen: {e}", file=sys.stderr)
         return 1
     if args.board_at is not None:
@@ -242,7 +243,7 @@ def _run(args: argparse.Namespace, sigs: _Signals) -> int:
                      f"latency {cam.latency_ms:g} ms; camera source net:{addr.frames})")
             _say("Ctrl-C to stop")
         sigs.wait(args.seconds, args.status_every,
-                         lambda: print(f"cell sim run: {json.dumps(live.status())}", file=sys.stderr, flush=True))
+                  lambda: print(f"cell sim run: {json.dumps(live.status())}", file=sys.stderr, flush=True))
     finally:
         live.stop()
         if args.truth:
