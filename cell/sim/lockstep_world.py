@@ -92,7 +92,7 @@ class LockstepPlant:
         return cls(world, plant, robot)
 
     def advance(self, t_ns: int) -> None:
-        self.robot.advance(t_ns) if self.world.tool_pose is None else None
+        """Move plant, world and robot to ``t_ns`` (the world advances the robot per sub-step)."""
         self.plant.advance(t_ns)
         self.world.advance(t_ns)
         self.robot.advance(t_ns)
@@ -178,7 +178,6 @@ class OraclePicker:
             p = self._grasp_pose(obj, t_ns + 300_000_000)
             if not robot.move(p[0], p[1], p[2] + 60.0, p[3]).ok:
                 self.target, self.state = None, "idle"
-                obj.attempts += 0
                 self.until = t_ns + 50_000_000
                 lp.world.truth.event(t_ns, "oracle_skip", obj.oid)
                 return
