@@ -68,6 +68,7 @@ class ClassicalDetector:
         self._ring_n = self._ring_i = self._frame_i = 0
         self._bg_small: np.ndarray | None = None
         self._bg_full: np.ndarray | None = None
+        self._frame_up = -1
         self._k_open = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(cfg.open_px),) * 2)
         self._k_close = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(cfg.close_px),) * 2)
         self._w = np.array([cfg.l_weight, 1.0, 1.0], np.float32)
@@ -171,9 +172,13 @@ class ClassicalDetector:
             r0 = (self._frame_i * band) % rows
             r1 = min(rows, r0 + band)
             self._bg_small[r0:r1] = np.median(self._ring[: self._ring_n, r0:r1], axis=0)
-        if self._bg_full is None or self._bg_full.shape != lab.shape:
+        if self._bg_full is None or self._bg_full.shape != lab.shape or self._ring_n == cfg.bg_min_samples:
             self._bg_full = np.empty_like(lab)
-        cv2.resize(self._bg_small, (w, h), dst=self._bg_full, interpolation=cv2.INTER_LINEAR)
+            self._frame_up = -1
+        # The background changes slowly: bring it to full size once per sampling period.
+        if self._frame_i // cfg.bg_every != self._frame_up:
+            self._frame_up = self._frame_i // cfg.bg_every
+            cv2.resize(self._bg_small, (w, h), dst=self._bg_full, interpolation=cv2.INTER_LINEAR)
         return self._bg_full
 
     def _split(self, c: np.ndarray, depth: int = 0) -> list[np.ndarray]:
@@ -256,16 +261,16 @@ class ClassicalDetector:
         m = np.zeros((h, w), np.uint8)
         cv2.drawContours(m, [contour], -1, 255, -1, offset=(-x, -y))
         m = cv2.erode(m, None, iterations=1)  # edge pixels mix belt and object colour
-        sel = m > 0
-        if not sel.any():
-            sel = np.ones((h, w), bool)
-        hsv = cv2.cvtColor(frame_bgr[y:y + h, x:x + w], cv2.COLOR_BGR2HSV)[sel]
-        lb = lab[y:y + h, x:x + w][sel].astype(np.float32)
-        hue = hsv[:, 0].astype(np.float32)
-        sat = hsv[:, 1].astype(np.float32) / 255.0
-        hist = np.bincount((hue * HUE_BINS / 180.0).astype(np.int64).clip(0, HUE_BINS - 1),
-                           weights=sat, minlength=HUE_BINS)
-        hist = hist / max(float(len(hue)), 1.0)
+        if not cv2.countNonZero(m):
+            m[:] = 255
+        hsv = cv2.cvtColor(frame_bgr[y:y + h, x:x + w], cv2.COLOR_BGR2HSV)
+        # Hue histogram weighted by saturation (grey pixels have no meaningful hue).
+        h2 = cv2.calcHist([hsv], [0, 1], m, [HUE_BINS, 4], [0, 180, 0, 256])
+        n_px = max(float(h2.sum()), 1.0)
+        hist = (h2 @ np.array([0.125, 0.375, 0.625, 0.875], np.float32)) / n_px
+        _, s_mean, v_mean, _ = cv2.mean(hsv, m)
+        lm, ls = cv2.meanStdDev(lab[y:y + h, x:x + w], mask=m)
+        lm, ls = lm.ravel(), ls.ravel()
         area = float(cv2.contourArea(contour))
         hull = float(cv2.contourArea(cv2.convexHull(contour))) or 1.0
         (_, _), (rw, rh), _ = cv2.minAreaRect(contour)
@@ -279,16 +284,51 @@ class ClassicalDetector:
             math.log(max(area, 1.0)),
             math.log(max(short, 1.0)),
         ]
-        l_mean = float(lb[:, 0].mean())
-        l_bg = float(bg[y:y + h, x:x + w][sel][:, 0].mean()) if bg is not None else 128.0
+        l_mean = float(lm[0])
+        l_bg = float(cv2.mean(bg[y:y + h, x:x + w], m)[0]) if bg is not None else 128.0
         colour = [
             l_mean / max(l_bg, 1.0) / 4.0,
-            float(sat.mean()), float(hsv[:, 2].mean()) / 255.0,
-            float(lb[:, 0].std()) / 64.0,
-            float(lb[:, 0].mean()) / 255.0, (float(lb[:, 1].mean()) - 128) / 64.0,
-            (float(lb[:, 2].mean()) - 128) / 64.0,
+            s_mean / 255.0, v_mean / 255.0,
+            float(ls[0]) / 64.0,
+            l_mean / 255.0, (float(lm[1]) - 128) / 64.0,
+            (float(lm[2]) - 128) / 64.0,
         ]
-        return np.array(list(hist * 4.0) + colour + shape, np.float32)
+        prof = ClassicalDetector._profiles(lab, contour, l_bg)
+        return np.array(list(hist * 4.0) + colour + shape + prof, np.float32)
+
+    @staticmethod
+    def _profiles(lab: np.ndarray, contour: np.ndarray, l_bg: float) -> list[float]:
+        """Lightness across and along the object, and its width along it, in its own frame.
+
+        A lying cylinder (bottle, can) is bright in a band and dark at its sides; a carton
+        or bag is flat; a bottle narrows to a neck at one end.  Profiles are folded
+        (object direction is ambiguous) and an asymmetry term keeps "one end differs".
+        """
+        x, y, w, h = cv2.boundingRect(contour)
+        c = contour - np.array([x, y], np.int32)
+        (cx, cy), (rw, rh), ang = cv2.minAreaRect(c)
+        if rw < rh:  # make the long axis horizontal in the patch
+            rw, rh, ang = rh, rw, ang + 90.0
+        rw, rh = max(int(rw), 4), max(int(rh), 4)
+        M = cv2.getRotationMatrix2D((cx, cy), ang, 1.0)
+        M[:, 2] += (rw / 2.0 - cx, rh / 2.0 - cy)
+        patch = cv2.warpAffine(lab[y:y + h, x:x + w, 0], M, (rw, rh), flags=cv2.INTER_LINEAR)
+        m = np.zeros((h, w), np.uint8)
+        cv2.drawContours(m, [c], -1, 255, -1)
+        mp = cv2.warpAffine(m, M, (rw, rh), flags=cv2.INTER_NEAREST)
+        p = cv2.resize(patch.astype(np.float32) * (mp > 0), (16, 8), interpolation=cv2.INTER_AREA)
+        mk = cv2.resize((mp > 0).astype(np.float32), (16, 8), interpolation=cv2.INTER_AREA)
+        lum = p / np.maximum(mk, 1e-3) / max(l_bg, 1.0)
+        across = lum.mean(axis=1)  # 8, across the short axis
+        along = lum.mean(axis=0)  # 16, along the long axis
+        width = mk.mean(axis=0)  # 16: how full each slice is (a neck is not)
+        def fold(v: np.ndarray) -> list[float]:
+            f = (v + v[::-1]) / 2.0
+            return list(f[: len(v) // 2])
+        return (fold(across) + fold(along.reshape(8, 2).mean(axis=1))
+                + fold(width.reshape(8, 2).mean(axis=1))
+                + [float(np.abs(width - width[::-1]).mean()) * 4.0,
+                   float(np.abs(along - along[::-1]).mean())])
 
     # -- detector ------------------------------------------------------------------
     def extract(self, frame_bgr: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -45,7 +45,9 @@ class SimFeed:
         self.name = f"sim:{self.scenario.name}"
         self.fps = float(cam.spec.fps)
         self.period_ns = cam.period_ns
-        self.belt_speed_mm_s = float(self.scenario.belt_speed_mm_s)
+        # The true surface speed (it differs from the scenario's nominal one); the cell has
+        # it from the encoder velocity and the calibrated Ke.
+        self.belt_speed_mm_s = float(self.world.belt.speed_mm_s)
         self.belt_direction_deg = 0.0  # the world frame's x is the true belt direction
         self.model = cam.model
         self.pixel_to_plane = TrueCameraMap(cam.model)
