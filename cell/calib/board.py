@@ -130,18 +130,50 @@ def write_board(path: str | Path, spec: BoardSpec | None = None, dpi: float = 30
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    img = render_board(spec, dpi)
     suffix = path.suffix.lower()
     if suffix == ".png":
-        plt.imsave(path, img, cmap="gray", vmin=0, vmax=255, dpi=dpi)
+        plt.imsave(path, render_board(spec, dpi), cmap="gray", vmin=0, vmax=255, dpi=dpi)
     elif suffix == ".pdf":
-        fig = plt.figure(figsize=(A4_LANDSCAPE_MM[0] / 25.4, A4_LANDSCAPE_MM[1] / 25.4))
-        ax = fig.add_axes((0, 0, 1, 1))
-        ax.imshow(img, cmap="gray", vmin=0, vmax=255, interpolation="nearest",
-                  extent=(0, A4_LANDSCAPE_MM[0], A4_LANDSCAPE_MM[1], 0))
-        ax.set_axis_off()
-        fig.savefig(path, dpi=dpi)
-        plt.close(fig)
+        write_vector_page(path, spec or BoardSpec())
     else:
         raise ValueError(f"board output must end in .png or .pdf, got {path.name!r}")
     return path
+
+
+def write_vector_page(path: Path, spec: BoardSpec, dpi: float | None = None) -> None:
+    """Vector A4 page (PDF; any matplotlib format): axes span the page exactly, data units are mm."""
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Rectangle
+
+    W, H = A4_LANDSCAPE_MM
+    fig = plt.figure(figsize=(W / 25.4, H / 25.4))
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.set_xlim(0, W)
+    ax.set_ylim(H, 0)
+    ax.set_axis_off()
+    ox, oy = page_origin_mm(spec)
+    s = spec.square_mm
+    nsx, nsy = spec.squares
+    for a in range(nsx):
+        for b in range(nsy):
+            if (a + b) % 2 == 0:
+                ax.add_patch(Rectangle((ox - s + a * s, oy - s + b * s), s, s, facecolor="black", edgecolor="none"))
+    lw = 0.5 / 25.4 * 72  # 0.5 mm in points
+    for n, (mx, my, _z) in enumerate(spec.marker_points()):
+        a, b = int((mx + s) // s), int((my + s) // s)
+        ink = "white" if (a + b) % 2 == 0 else "black"
+        cx, cy = ox + mx, oy + my
+        ax.add_patch(Circle((cx, cy), 0.3 * s, facecolor="none", edgecolor=ink, linewidth=lw))
+        ax.plot([cx - 0.4 * s, cx + 0.4 * s], [cy, cy], color=ink, linewidth=lw)
+        ax.plot([cx, cx], [cy - 0.4 * s, cy + 0.4 * s], color=ink, linewidth=lw)
+        ax.text(cx + (-0.9 * s if n in (0, 2) else 0.6 * s), cy + (-0.6 * s if n in (0, 1) else 0.95 * s),
+                str(n + 1), fontsize=12)
+    xmin, _ymin, _xmax, ymax = spec.extent_mm
+    xr, yr = ox + xmin, oy + ymax + 10.0
+    ax.plot([xr, xr + RULER_MM], [yr, yr], color="black", linewidth=lw)
+    for cm in range(11):
+        ax.plot([xr + 10 * cm] * 2, [yr, yr - (4.0 if cm % 5 == 0 else 2.5)], color="black", linewidth=lw)
+    ax.text(xr + RULER_MM + 5.0, yr, f"0 - {RULER_MM:.0f} mm; squares {s:g} mm; print at 100 % (no fit to page)",
+            fontsize=8, va="center")
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)

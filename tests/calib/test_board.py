@@ -68,3 +68,18 @@ def test_geometry_for_others():
     assert g["inner_corners"].shape == (70, 3) and np.allclose(g["inner_corners"][9], [180, 0, 0])
     assert np.allclose(g["markers"], [[-10, -10, 0], [190, -10, 0], [-10, 130, 0], [190, 130, 0]])
     assert g["check_points"].shape == (12, 3) and np.allclose(g["check_points"][-1], [180, 120, 0])
+
+
+def test_vector_page_scale(tmp_path):
+    # the PDF's drawing code, rasterised through matplotlib at a known dpi
+    from cell.calib.board import write_vector_page
+
+    p = tmp_path / "vec.png"
+    write_vector_page(p, BoardSpec(), dpi=150)
+    img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+    assert abs(img.shape[0] - 210 / 25.4 * 150) < 1 and abs(img.shape[1] - 297 / 25.4 * 150) < 1
+    ok, c = cv2.findChessboardCornersSB(img, (10, 7))
+    assert ok
+    g = c.reshape(7, 10, 2)
+    span = (g[:, :, 0].max() - g[:, :, 0].min()) * 25.4 / 150
+    assert span == pytest.approx(180.0, abs=0.3)
