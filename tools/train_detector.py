@@ -40,7 +40,7 @@ def collect_classical(source: str, scenario: str, seed: int, seconds: float, ste
     from cell.vision.detect_classical import ClassicalConfig, ClassicalDetector
 
     feed = make_feed(source, scenario, seed)
-    det = ClassicalDetector(ClassicalConfig(model=""))
+    det = ClassicalDetector(ClassicalConfig(model="none"))
     X: list[np.ndarray] = []
     Y: list[str] = []
     n = int(seconds * feed.fps)
@@ -83,7 +83,7 @@ def train_classical(args: argparse.Namespace) -> int:
             Y += y
             print(f"{sc} seed {1000 + 17 * s + k}: {len(x)} samples", flush=True)
     print("classes:", dict(Counter(Y)))
-    det = ClassicalDetector(ClassicalConfig(model=""))
+    det = ClassicalDetector(ClassicalConfig(model="none"))
     det.fit(np.array(X), Y)
     out = Path(args.out or MODELS / "classical-sim.npz")
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -27,6 +27,7 @@ import numpy as np
 from cell.vision.detector import LABELS, RawDetection, StageTimes, from_min_area_rect
 
 HUE_BINS = 12
+N_FEATURES = 39  # bump when features() changes: old models are refused, not misread
 DEFAULT_MODEL = Path(__file__).with_name("models") / "classical-sim.npz"
 
 
@@ -101,6 +102,10 @@ class ClassicalDetector:
 
     def load(self, path: str | os.PathLike[str]) -> None:
         z = np.load(path)
+        if z["X"].shape[1] != N_FEATURES:
+            raise ValueError(f"{path}: feature model for {z['X'].shape[1]} features, this "
+                             f"detector computes {N_FEATURES}; retrain it "
+                             "(tools/train_detector.py classical)")
         self.X = z["X"].astype(np.float32)
         self.y = z["y"]
         self.mu, self.sd = z["mu"], z["sd"]

@@ -35,7 +35,7 @@ def wait_snap(sup, pred, timeout: float, step: float = 0.05):
 def make_config(**kw) -> WorkerConfig:
     return WorkerConfig(
         source_factory=functools.partial(synth_source, fps=20.0, speed_mm_s=400.0),
-        detector_factory=functools.partial(ClassicalDetector, ClassicalConfig()),
+        detector_factory=functools.partial(ClassicalDetector, ClassicalConfig(model="none")),
         pixel_to_plane=synth_px_to_mm,
         filter=FilterConfig(belt_speed_mm_s=400.0, min_hits=2),
         nice=0, **kw)
@@ -69,7 +69,7 @@ def test_worker_killed_is_reported_and_restarted():
 
 def test_crashing_worker_backs_off_and_says_why():
     cfg = WorkerConfig(source_factory=functools.partial(synth_source, fail="camera unplugged"),
-                       detector_factory=functools.partial(ClassicalDetector, ClassicalConfig()),
+                       detector_factory=functools.partial(ClassicalDetector, ClassicalConfig(model="none")),
                        pixel_to_plane=synth_px_to_mm, nice=0)
     sup = VisionSupervisor(cfg, SupervisorConfig(backoff_s=(0.2, 0.4, 60.0)))
     with sup:
