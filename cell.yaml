@@ -110,4 +110,5 @@ sim:
   host: 127.0.0.1
   modbus_port: 5020
   robot_port: 43000
+  frame_port: 43100
   seed: 1

@@ -21,6 +21,59 @@ from cell.io.robot import RobotDriver
 from cell.kin.fromconfig import limits_from, workspace_from
 
 
+def vision_parts(cfg: Config, calibration: Any) -> tuple[Any, Any]:
+    """The target filter's configuration and the pixel → board-plane map of a calibration."""
+    import math
+
+    import numpy as np
+
+    from cell.vision.filter import FilterConfig
+    from cell.vision.planemap import CameraPlane
+
+    cam = calibration.camera
+    R, t = np.asarray(cam.R, float), np.asarray(cam.t, float).ravel()
+    centre = -R.T @ t  # camera centre in the board frame
+    fcfg = FilterConfig(belt_direction_deg=math.degrees(calibration.result.theta),
+                        belt_speed_mm_s=cfg.belt.nominal_speed_mm_s,
+                        camera_centre_mm=(float(centre[0]), float(centre[1]), abs(float(centre[2]))),
+                        min_confidence=cfg.vision.min_confidence)
+    return fcfg, CameraPlane.of(cam.K, cam.dist, R, centre)
+
+
+def build_vision(cfg: Config, calibration: Any, source_spec: str) -> Any:
+    """The vision worker (a separate process) and its supervisor, for a calibrated cell."""
+    import functools
+
+    from cell.vision.source import open_source
+    from cell.vision.worker import SupervisorConfig, VisionSupervisor, WorkerConfig
+
+    cam = next((d for d in cfg.devices.values() if d.kind == "camera"), None)
+    fcfg, plane = vision_parts(cfg, calibration)
+    wcfg = WorkerConfig(source_factory=functools.partial(open_source, source_spec,
+                                                         cam.latency_ms if cam else 0.0),
+                        detector_factory=functools.partial(make_detector_by_name, cfg.vision.detector,
+                                                           cfg.vision.model, cfg.vision.threads),
+                        pixel_to_plane=plane, filter=fcfg, threads=cfg.vision.threads)
+    return VisionSupervisor(wcfg, SupervisorConfig())
+
+
+def make_detector_by_name(kind: str, model: str = "", threads: int = 1) -> Any:
+    """A detector as ``vision.detector`` names it (module-level: picklable for the worker)."""
+    if kind == "onnx":
+        from cell.vision.detect_onnx import OnnxDetector
+
+        return OnnxDetector(model or default_onnx_model(), intra_threads=max(1, threads))
+    from cell.vision.detect_classical import ClassicalDetector
+
+    return ClassicalDetector()
+
+
+def default_onnx_model() -> str:
+    import importlib.resources as ir
+
+    return str(ir.files("cell.vision") / "models" / "sim-yolo.onnx")
+
+
 def bus_specs(cfg: Config, tcp_override: tuple[str, int] | None = None) -> dict[str, BusSpec]:
     out = {}
     for name, b in cfg.buses.items():
@@ -127,10 +180,21 @@ def _runtime(cfg: Config, plant: DriverPlant, record: Path | None, synthetic: bo
 
 
 def build_hardware(cfg: Config, args: argparse.Namespace, record: Path | None):  # noqa: ANN201
-    return _runtime(cfg, DriverPlant(cfg), record)
+    from cell.calibration_store import load_calibration_or_none
+
+    calib = load_calibration_or_none(cfg)
+    cam = next((d for d in cfg.devices.values() if d.kind == "camera"), None)
+    vision = build_vision(cfg, calib, cam.source) if calib is not None and cam is not None else None
+    return _runtime(cfg, DriverPlant(cfg, vision=vision), record)
 
 
 def build_live(cfg: Config, args: argparse.Namespace, record: Path | None):  # noqa: ANN201
+    """`cell run --sim`: the real drivers and vision worker against `cell sim` on loopback."""
+    from cell.calibration_store import load_calibration_or_none
+
     s = cfg.sim
-    plant = DriverPlant(cfg, modbus_tcp=(s.host, s.modbus_port), robot_addr=(s.host, s.robot_port))
+    calib = load_calibration_or_none(cfg)
+    vision = build_vision(cfg, calib, f"net:{s.host}:{s.frame_port}") if calib is not None else None
+    plant = DriverPlant(cfg, modbus_tcp=(s.host, s.modbus_port), robot_addr=(s.host, s.robot_port),
+                        vision=vision)
     return _runtime(cfg, plant, record)

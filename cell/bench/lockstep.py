@@ -9,18 +9,16 @@ filter (with the *calibrated* camera model).  Robot moves pass the driver's work
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import Any
-
-import numpy as np
 
 from cell.config import Config
 from cell.control import Controller
 from cell.image import (Command, CommandKind, Detection, Health, InputImage, OutputImage, RobotIn, RobotOp,
                         SafetyIn, VisionIn)
 from cell.kin.fromconfig import workspace_from
+from cell.live import make_detector_by_name, vision_parts
 from cell.sim.lockstep_world import LockstepPlant
 from cell.sim.scenario import Scenario
 from cell.track.planner import TrackingPlanner
@@ -76,20 +74,11 @@ class InlineVision:
     """The vision worker's pipeline, run inline on the frames the world delivers."""
 
     def __init__(self, cfg: Config, calibration: Any, detector: str, processing_ms: float):
-        from cell.vision.filter import FilterConfig, TargetFilter
+        from cell.vision.filter import TargetFilter
 
-        self.detector = make_detector(cfg, detector)
-        cam = calibration.camera
-        R, t = np.asarray(cam.R, float), np.asarray(cam.t, float).ravel()
-        centre = -R.T @ t
-        theta_deg = math.degrees(calibration.result.theta)
-        from cell.vision.planemap import CameraPlane
-
-        plane = CameraPlane.of(cam.K, cam.dist, R, centre)
-        self.filter = TargetFilter(FilterConfig(belt_direction_deg=theta_deg,
-                                                camera_centre_mm=(float(centre[0]), float(centre[1]),
-                                                                  abs(float(centre[2]))),
-                                                min_confidence=cfg.vision.min_confidence), plane)
+        self.detector = make_detector_by_name(detector, cfg.vision.model, cfg.vision.threads)
+        fcfg, plane = vision_parts(cfg, calibration)
+        self.filter = TargetFilter(fcfg, plane)
         self.delay_ns = int(processing_ms * MS)
         self.pending: list[tuple[int, tuple[Detection, ...]]] = []
         self.frames = 0
@@ -110,20 +99,6 @@ class InlineVision:
         while self.pending and self.pending[0][0] <= now:
             out.extend(self.pending.pop(0)[1])
         return tuple(out)
-
-
-def make_detector(cfg: Config, kind: str) -> Any:
-    if kind == "onnx":
-        from cell.vision.detect_onnx import OnnxDetector
-
-        from cell.vision import models as _m  # noqa: F401 - the package's model folder
-        import importlib.resources as ir
-
-        model = cfg.vision.model or str(ir.files("cell.vision") / "models" / "sim-yolo.onnx")
-        return OnnxDetector(model, threads=max(1, cfg.vision.threads))
-    from cell.vision.detect_classical import ClassicalDetector
-
-    return ClassicalDetector()
 
 
 def sim_config(cfg: Config, scenario: Scenario, policy: str | None) -> Config:
