@@ -23,6 +23,7 @@ _AREAS = (
     "cell.io.robot_cli",
     "cell.bench.scan",
     "cell.bench.sort",
+    "cell.bench.simcalib",
 )
 
 

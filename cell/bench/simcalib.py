@@ -136,3 +136,51 @@ def chain_error(calib: CalibFile, scenario: Scenario, grid_step_mm: float = 50.0
     a = np.array(errs)
     return {"points": int(a.size), "mean_mm": float(a.mean()), "max_mm": float(a.max()),
             "p95_mm": float(np.percentile(a, 95))}
+
+
+def _cmd(args: Any) -> int:
+    import json
+
+    from cell.bench.sort import load_scenario
+    from cell.calib.calfile import write_calibration
+    from cell.config import load_config
+
+    sc = load_scenario(args.scenario)
+    r = run_sim_calibration(sc, args.seed, downstream_touches=args.downstream_touches, noise=args.noise,
+                            method=args.method)
+    res = r.calib.result
+    err = chain_error(r.calib, sc)
+    out = {"scenario": sc.name, "seed": args.seed, "method": res.method, "images": r.images_used,
+           "camera_rms_px": r.camera_rms_px, "theta_deg": math.degrees(res.theta), "Ke": res.Ke, "L1": res.L1,
+           "L2": res.L2, "touch_residuals_mm": {x.name: x.norm_mm for x in res.residuals},
+           "warnings": list(res.warnings), "chain_vs_truth": err}
+    if args.write:
+        cfg = load_config(args.config)
+        out["written"] = str(write_calibration(cfg.paths.calibration, r.calib))
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"HECE-IC in the simulator: {sc.name}, seed {args.seed}, method {res.method}")
+    print(f"  camera: {r.images_used} images, reprojection {r.camera_rms_px:.3f} px")
+    print(f"  theta {math.degrees(res.theta):.4f}°  Ke {res.Ke:.6f} mm/count  L1 {res.L1:.2f} mm  L2 {res.L2:.2f} mm")
+    for x in res.residuals:
+        print(f"  {x.name:<22} residual {x.norm_mm:.3f} mm")
+    print(f"  chain vs truth over the pick window ({err['points']} points): mean {err['mean_mm']:.3f} mm, "
+          f"p95 {err['p95_mm']:.3f} mm, max {err['max_mm']:.3f} mm")
+    if args.write:
+        print(f"  written: {out['written']}")
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("calibrate-sim", help="run the three HECE-IC steps in the simulator (writes the "
+                                             "calibration for `cell run --sim`)")
+    p.add_argument("--config", default="cell.yaml")
+    p.add_argument("--scenario", default="paper-clean")
+    p.add_argument("--seed", type=int, default=101)
+    p.add_argument("--method", choices=("paper", "joint"), default="joint")
+    p.add_argument("--downstream-touches", type=int, choices=(1, 4), default=1)
+    p.add_argument("--noise", default=None, help="touch noise level (paper Table II), default the scenario's")
+    p.add_argument("--write", action="store_true", help="write the calibration file of cell.yaml")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd)
