@@ -1,5 +1,4 @@
 import struct
-import zlib
 
 import cv2
 import numpy as np

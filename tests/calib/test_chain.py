@@ -3,7 +3,7 @@ import pytest
 
 from cell.calib.camera import CameraModel
 from cell.calib.chain import Chain, tool_transform
-from cell.calib.geometry import apply, rot_z
+from cell.calib.geometry import rot_z
 from cell.calib.solve import solve
 from helpers import CELL, true_down, true_up
 import synth

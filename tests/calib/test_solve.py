@@ -6,7 +6,7 @@ import pytest
 from cell.calib.bench import TABLE_III, check_points, experiment1, run_cli, run_level
 from cell.calib.geometry import T_BU, T_CB, apply, inverse, rot_z
 from cell.calib.solve import SolveError, Touches, solve
-from helpers import CELL, MARKERS, marker_touches, true_down, true_up
+from helpers import CELL, MARKERS, marker_touches, true_down
 
 
 @pytest.mark.parametrize("method", ["paper", "joint"])
