@@ -154,9 +154,11 @@ class ToolPhysics:
     # -- geometry helpers ------------------------------------------------------------------
     def _point(self, tcp: tuple[float, float, float, float], rot: float,
                off: tuple[float, float, float]) -> tuple[float, float, float, float]:
+        # paper eq. 28 as a homogeneous matrix [Rot(z, rot) | offset]: the offset is in the
+        # flange frame (turned by the flange yaw r only); the tool's axes are turned by r + rot
         x, y, z, r = tcp
         ox, oy, oz = off
-        c, s = _rot2(r + rot)
+        c, s = _rot2(r)
         return x + c * ox - s * oy, y + s * ox + c * oy, z + oz, r + rot
 
     def gripper_point(self, tcp: tuple[float, float, float, float]) -> tuple[float, float, float, float]:

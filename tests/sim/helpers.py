@@ -59,7 +59,7 @@ def cup_pose_over(w: World, obj, dx: float = 0.0, dy: float = 0.0, press: float 
     ox, oy = w.object_xy(obj)
     sp = w.tool.spec
     r = 0.0
-    a = math.radians(r + sp.suction_rotation_deg)
+    a = math.radians(r)  # eq. 28: the cup offset is in the flange frame
     ox_r = math.cos(a) * sp.suction_offset[0] - math.sin(a) * sp.suction_offset[1]
     oy_r = math.sin(a) * sp.suction_offset[0] + math.cos(a) * sp.suction_offset[1]
     pr = g.to_robot(np.array([ox + dx, oy + dy, obj.top_z - press]))
