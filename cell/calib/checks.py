@@ -148,13 +148,19 @@ def _coplanar_check(t: Touches, tol: CheckTolerances, rep: CheckReport, bad: set
             f"{t.up_names[i]} is {size:.1f} mm off the plane of touches {_range_names(rest_names)} — redo {t.up_names[i]}"))
     else:
         size = max(off)
-        which = sorted(cands) if 1 < len(cands) < len(good) else good
-        names = " or ".join(t.up_names[k] for k in which)
+        all_names = _range_names([t.up_names[k] for k in good])
+        if 1 < len(cands) < len(good):
+            names = " or ".join(t.up_names[k] for k in sorted(cands))
+            redo = " and ".join(t.up_names[k] for k in sorted(cands))
+            why = "the downstream touches cannot tell which"
+        else:
+            names, redo = "one of them", f"touches {all_names}"
+            why = "the downstream touches cannot tell which" if len(t.down_board) else \
+                "touch the downstream line to tell which"
         rep.issues.append(CheckIssue(
             "coplanar", "", size,
-            f"touches {_range_names([t.up_names[k] for k in good])} are not coplanar: {names} is {size:.1f} mm off "
-            f"the plane of the others (the downstream touches cannot tell which) — redo "
-            f"{' and '.join(t.up_names[k] for k in which)}"))
+            f"touches {all_names} are not coplanar: {names} is {size:.1f} mm off the plane of the others "
+            f"({why}) — redo {redo}"))
         bad.update(good)
 
 
