@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -202,6 +203,7 @@ def run_bench(feed: Feed, detector: Detector, seconds: float = 20.0,
     busy_s = sum(total) / 1e3
     res: dict[str, object] = {
         "feed": feed.name,
+        "host_load_avg": round(os.getloadavg()[0], 2),  # latencies depend on what else runs
         "frames": processed,
         "fps": processed / busy_s if busy_s > 0 else math.nan,
         "camera_fps": feed.fps,
@@ -231,7 +233,8 @@ def format_table(r: dict[str, object]) -> str:
     pe = r["position_error_mm"]
     ob = r["objects"]
     lines = [
-        f"vision bench  feed {r['feed']}  frames {r['frames']}  camera {r['camera_fps']:g} fps",
+        f"vision bench  feed {r['feed']}  frames {r['frames']}  camera {r['camera_fps']:g} fps"
+        f"  host load {r['host_load_avg']}",
         f"  fps (host capacity)   {f(r['fps'], 1)}",
         f"  latency ms            p50 {f(lat['p50'], 2)}  p99 {f(lat['p99'], 2)}"  # type: ignore[index]
         f"  max {f(lat['max'], 2)}",  # type: ignore[index]

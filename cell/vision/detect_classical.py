@@ -49,6 +49,8 @@ class ClassicalConfig:
     split_max_ratio: float = 2.5  # cut length / (sum of the two depths), at most
     split_min_part_px: int = 2200  # every part of a cut must be object-sized …
     split_min_width_px: float = 36.0  # … and object-wide (a bottle's neck is not)
+    split_part_solidity: float = 0.93  # parts this convex are separate objects …
+    split_colour_min: float = 25.0  # … or parts this different in colour (Lab L1)
     k: int = 7
     model: str = ""  # learnt feature model (.npz); "" = the shipped one, "none" = no model
     # Learnt classes that are not targets (leaves, scraps, belt stains): never reported.
@@ -186,7 +188,27 @@ class ClassicalDetector:
             cv2.resize(self._bg_small, (w, h), dst=self._bg_full, interpolation=cv2.INTER_LINEAR)
         return self._bg_full
 
-    def _split(self, c: np.ndarray, depth: int = 0) -> list[np.ndarray]:
+    def _distinct(self, parts: list[np.ndarray], lab: np.ndarray | None) -> bool:
+        """Parts of a cut look like separate objects: different colours, or each convex."""
+        sol = []
+        for p in parts:
+            hull = cv2.contourArea(cv2.convexHull(p))
+            sol.append(cv2.contourArea(p) / hull if hull > 0 else 0.0)
+        if min(sol) >= self.cfg.split_part_solidity:
+            return True
+        if lab is None:
+            return False
+        means = []
+        for p in parts:
+            x, y, w, h = cv2.boundingRect(p)
+            m = np.zeros((h, w), np.uint8)
+            cv2.drawContours(m, [p - np.array([x, y], np.int32)], -1, 255, -1)
+            means.append(np.array(cv2.mean(lab[y:y + h, x:x + w], m)[:3]) * self._w)
+        return max(float(np.abs(a - b).sum()) for a in means for b in means) >= \
+            self.cfg.split_colour_min
+
+    def _split(self, c: np.ndarray, depth: int = 0, lab: np.ndarray | None = None
+               ) -> list[np.ndarray]:
         """Touching objects → separate contours, cut between two deep concavities.
 
         Two convex objects pressed together leave two deep convexity defects facing each
@@ -232,17 +254,20 @@ class ClassicalDetector:
                     cv2.contourArea(p) < cfg.split_min_part_px
                     or min(cv2.minAreaRect(p)[1]) < cfg.split_min_width_px for p in parts):
                 continue
+            parts = [p - off.astype(np.int32) for p in parts]
+            if not self._distinct(parts, lab):
+                continue  # one irregular object (a crumpled bag), not several
             out: list[np.ndarray] = []
             for p in parts:
-                p = p - off.astype(np.int32)
-                out += self._split(p, depth + 1)
+                out += self._split(p, depth + 1, lab)
             return out
         return [c]
 
-    def blobs(self, mask: np.ndarray) -> list[np.ndarray]:
+    def blobs(self, mask: np.ndarray, lab: np.ndarray | None = None) -> list[np.ndarray]:
         cfg = self.cfg
         cs, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         max_area = cfg.max_area_frac * mask.shape[0] * mask.shape[1]
+        H, W = mask.shape[:2]
         out = []
         for c in cs:
             a = cv2.contourArea(c)
@@ -250,8 +275,12 @@ class ClassicalDetector:
                 continue
             if cfg.split_touching:
                 hull = cv2.contourArea(cv2.convexHull(c))
-                if hull > 0 and a / hull < cfg.split_solidity:
-                    out += self._split(c)
+                bx, by, bw, bh = cv2.boundingRect(c)
+                on_edge = bx <= 2 or by <= 2 or bx + bw >= W - 3 or by + bh >= H - 3
+                # A cluster cut by the frame edge stays whole: its parts are partial views
+                # (the filter drops it) until it is fully in view.
+                if hull > 0 and a / hull < cfg.split_solidity and not on_edge:
+                    out += self._split(c, lab=lab)
                     continue
             out.append(c)
         return out
@@ -340,14 +369,15 @@ class ClassicalDetector:
         """(contour, features) for every blob: the training view of the detector."""
         lab = self._lab(frame_bgr)
         mask = self.foreground(frame_bgr, lab)
-        return [(c, self.features(frame_bgr, lab, c, self._bg_full)) for c in self.blobs(mask)]
+        return [(c, self.features(frame_bgr, lab, c, self._bg_full))
+                for c in self.blobs(mask, lab)]
 
     def detect(self, frame_bgr: np.ndarray) -> list[RawDetection]:
         t0 = time.perf_counter_ns()
         lab = self._lab(frame_bgr)
         mask = self.foreground(frame_bgr, lab)
         t1 = time.perf_counter_ns()
-        contours = self.blobs(mask)
+        contours = self.blobs(mask, lab)
         t2 = time.perf_counter_ns()
         out = []
         for c in contours:
