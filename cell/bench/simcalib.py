@@ -86,7 +86,7 @@ def run_sim_calibration(scenario: Scenario, seed: int, *, downstream_touches: in
         world.place_board(float(x), float(y), float(yaw))
         img, t = _frame(sim, t)
         images.append((f"sim-{i:02d}", img))
-    cam = calibrate(images, BoardSpec())
+    cam = calibrate(images, BoardSpec(), focal_px=scenario.camera.fx)  # nominal: the data sheet's
     e0 = sim.plant.sense(t)[0].count
     t = _run_belt_until(sim, t, UPSTREAM_X_W, speed_pct)
     up = np.array([world.jog_target(n, noise) for n in (1, 2, 3, 4)])

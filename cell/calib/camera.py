@@ -213,8 +213,16 @@ def coverage_of(all_corners: list[np.ndarray], size: tuple[int, int], cells: tup
 
 
 def calibrate(images: Iterable[tuple[str, np.ndarray]], spec: BoardSpec | None = None,
-              min_images: int = 10, outlier_factor: float = 3.0) -> CameraCalibration:
-    """Zhang's calibration; the last image given is the board pose F_C (must be accepted)."""
+              min_images: int = 10, outlier_factor: float = 3.0,
+              focal_px: float | None = None) -> CameraCalibration:
+    """Zhang's calibration; the last image given is the board pose F_C (must be accepted).
+
+    ``focal_px`` (the lens/sensor data-sheet value) fixes the focal length and the principal
+    point at the image centre.  Photos of a board lying flat on the belt are all parallel, which
+    leaves focal length and camera height undetermined (only their ratio is): the plane map is
+    right either way, but the camera height — which the vision's parallax correction for tall
+    objects needs — is only right with a known focal length.
+    """
     spec = spec or BoardSpec()
     objp = spec.inner_corner_points().astype(np.float32)
     reports: list[ImageReport] = []
@@ -247,7 +255,12 @@ def calibrate(images: Iterable[tuple[str, np.ndarray]], spec: BoardSpec | None =
                 f"{r.name}: {r.reason}" for r in reports if not r.accepted))
         obj = [objp] * len(found)
         img = [c.reshape(-1, 1, 2).astype(np.float32) for _i, c in found]
-        rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, None, None)
+        if focal_px:
+            K0 = np.array([[focal_px, 0.0, size[0] / 2.0], [0.0, focal_px, size[1] / 2.0], [0.0, 0.0, 1.0]])
+            flags = cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_FOCAL_LENGTH | cv2.CALIB_FIX_PRINCIPAL_POINT
+            rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, K0, None, flags=flags)
+        else:
+            rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, None, None)
         errs = []
         for (i, c), rv, tv in zip(found, rvecs, tvecs):
             proj, _ = cv2.projectPoints(objp, rv, tv, K, dist)
@@ -272,7 +285,7 @@ def calibrate(images: Iterable[tuple[str, np.ndarray]], spec: BoardSpec | None =
                         f"extrapolated — add images with the board near the edges and corners")
     normals = np.array([cv2.Rodrigues(rv)[0][:, 2] for rv in rvecs])
     spread = float(np.degrees(np.arccos(np.clip(np.min(normals @ normals.T), -1.0, 1.0))))
-    if spread < 5.0:
+    if spread < 5.0 and not focal_px:
         warnings.append(f"all board images are within {spread:.1f}° of parallel: the focal length and distortion are "
                         f"weakly determined (the belt-plane map is still fine); for reliable intrinsics tilt the "
                         f"board (prop up one edge) in three or more images")
