@@ -92,7 +92,7 @@ vision:
 
 policy:
   name: intercept            # intercept | baseline (the reference software's policy)
-  retries: 1
+  retries: 0                 # re-try a failed pick while the object is in the window
   unknown: skip              # unknown or low-confidence objects: skip | reject
   reject_bin: ""
   max_targets: 64
