@@ -61,7 +61,7 @@ BROKEN = [
     ("cell.yaml", "detector: classical ", "detector: yolo ", "vision.detector", "must be one of", "detector:"),
     ("recipes/glass_bottle.yaml", "bin: glass_metal", "bin: glass", "bin", "which cell.yaml does not define", "bin:"),
     ("recipes/glass_bottle.yaml", "force_n: 20", "force_n: 200", "gripper.force_n", "must be <= 100", "force_n"),
-    ("recipes/glass_bottle.yaml", "opening_margin: 0.08", "opening_margin: 0.25", "gripper.opening_margin",
+    ("recipes/glass_bottle.yaml", "opening_margin: 0.10", "opening_margin: 0.25", "gripper.opening_margin",
      "must be <= 0.1", "opening_margin"),
     ("recipes/metal_can.yaml", "labels: [metal_can]", "labels: [metal_can, glass_bottle]", "labels",
      "already claimed", "labels:"),
