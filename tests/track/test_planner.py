@@ -14,10 +14,10 @@ pm = pytest.importorskip("cell.fsm.pick_machine")
 
 @pytest.fixture(scope="module")
 def cfg():
-    try:
-        return config.load_config()
-    except Exception as e:  # the lead's cell.yaml is work in progress
-        pytest.skip(f"cell.yaml does not load: {e}")
+    from dataclasses import replace
+
+    c = config.load_config()
+    return replace(c, policy=replace(c.policy, retries=1))  # the retry path is under test
 
 
 def test_tracking_planner_end_to_end(cfg):
