@@ -12,6 +12,7 @@ from cell.confdsl import ConfigError
 #: Modules that add subcommands (``register(sub)``) and benchmarks (``register_bench(bench)``).
 _AREAS = (
     "cell.runtime_cli",
+    "cell.demo",
     "cell.calib.cli",
     "cell.sim.cli",
     "cell.sim.live_cli",
