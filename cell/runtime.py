@@ -155,6 +155,14 @@ class CellRuntime:
             dev = getattr(inp, name)
             devices[name] = {"health": dev.health.name.lower(), "error": getattr(dev, "error", "")
                              or getattr(dev, "last_error", "")}
+        # what the devices report (not what was commanded), for `cell status` and `cell jog`
+        devices["encoder"].update(count=inp.encoder.count, rejected_jumps=inp.encoder.rejected_jumps)
+        devices["conveyor"].update(running=inp.conveyor.running, forward=inp.conveyor.forward,
+                                   freq_pct=inp.conveyor.freq_pct, fault_code=inp.conveyor.fault_code)
+        devices["gripper"].update(position_mm=inp.gripper.position_mm, holding=inp.gripper.holding)
+        devices["vacuum"].update(valve_on=inp.vacuum.valve_on, pressure_kpa=inp.vacuum.pressure_kpa)
+        devices["robot"].update(moving=inp.robot.moving, refused=inp.robot.refused, errors=inp.robot.errors)
+        devices["vision"].update(alive=inp.vision.alive, frames=inp.vision.frames, drops=inp.vision.drops)
         d = self.ctl.status()
         d.update({"scan": st.as_dict(), "devices": devices,
                   "robot": {"x": inp.robot.x, "y": inp.robot.y, "z": inp.robot.z, "r": inp.robot.r,
