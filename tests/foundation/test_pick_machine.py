@@ -145,3 +145,19 @@ def test_two_picks_in_a_row(cfg) -> None:
     _, planner, _ = run(cfg, [job(), replace(job(), target_id=2)], steps=4000)
     assert [o.result for o in planner.outcomes] == [PickResult.OK, PickResult.OK]
     assert [o.target_id for o in planner.outcomes] == [1, 2]
+
+
+def test_recipe_reload_waits_for_the_pick_boundary(cfg) -> None:
+    new = tuple(replace(r, force_n=11.0) for r in cfg.recipes)
+    seen = {}
+
+    def hook(i, now, inp, ctl):  # noqa: ANN001
+        if ctl.pick.current is PickState.GRASP and "staged" not in seen:
+            seen["staged"] = True
+            ctl.pending_recipes = new
+        if "staged" in seen and ctl.pick.busy:
+            seen.setdefault("busy_old", ctl.recipes is not new)
+        return inp
+    ctl, planner, _ = run(cfg, [job()], hook=hook)
+    assert seen["busy_old"]  # not applied in the middle of the pick
+    assert ctl.recipes is new and ctl.pending_recipes is None and planner.recipes is new
