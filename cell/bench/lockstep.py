@@ -83,6 +83,26 @@ class InlineVision:
         self.pending: list[tuple[int, tuple[Detection, ...]]] = []
         self.frames = 0
         self.infer_s = 0.0
+        # the belt speed the filter's motion parallax divides by: measured from the encoder
+        # (calibrated Ke), as the cell does live through VisionSupervisor.set_belt_speed — the
+        # data-sheet speed is off by the drive's error, which biases every height estimate
+        self.ke = float(calibration.result.Ke)
+        self._enc: list[tuple[int, float]] = []
+        self.speed_mm_s = float("nan")
+
+    def note_encoder(self, count: float, t_ns: int, window_ns: int = 500 * MS) -> None:
+        """Feed an encoder sample; updates the filter's belt speed about every 100 ms."""
+        if not t_ns or (self._enc and t_ns - self._enc[-1][0] < 100 * MS):
+            return
+        self._enc.append((t_ns, count))
+        while len(self._enc) > 2 and t_ns - self._enc[1][0] >= window_ns:
+            self._enc.pop(0)
+        t0, c0 = self._enc[0]
+        if t_ns - t0 >= window_ns // 2:
+            v = (count - c0) * self.ke / ((t_ns - t0) * 1e-9)
+            if v > 1.0 and not abs(v - self.speed_mm_s) < 0.05:
+                self.speed_mm_s = v
+                self.filter.set_speed(v)
 
     def feed(self, frames: list, now: int) -> None:
         for fr in frames:
@@ -145,6 +165,7 @@ class LockstepCell:
 
     def read(self, now: int) -> InputImage:
         enc, conv, grip, vac = self.sim.plant.sense(now)
+        self.vision.note_encoder(enc.count, enc.t_ns)
         self.vision.feed(self.sim.world.poll_frames(), now)
         return InputImage(encoder=enc, conveyor=conv, gripper=grip, vacuum=vac, robot=self.link.read(now),
                           safety=SafetyIn(False, True, now, Health.OK),

@@ -71,6 +71,15 @@ class PickJob:
     speed_scale: float = 1.0
     lead_ms: float = 0.0  # aim this far ahead of the object to cancel servo lag
     bin_name: str = ""
+    # Suction without depth sensing: the cup's height over an object is not known (a carton is
+    # 25-75 mm tall), so the cup searches for it: from ``search_z`` (flange z) down towards
+    # ``grasp_z`` at ``search_speed_pct`` with the valve on, and stops where the vacuum sensor
+    # first says the cup touched a surface (``contact_kpa``), ``press_mm`` further into the
+    # bellows.  None: go straight to ``grasp_z`` (a known height).
+    search_z: float | None = None
+    search_speed_pct: float = 6.0
+    contact_kpa: float = -10.0
+    press_mm: float = 2.0
     # Scripted execution (the reference policy): ``script(stage, now, robot)`` gives one move per
     # stage ("approach", "descend", "grasp", "lift") sent once and waited for, no belt tracking;
     # ``tick(now)`` gates every transition (the reference polled every 30 ms).
@@ -87,6 +96,7 @@ class PickTuning:
     state_timeout_ms: float = 4000.0
     empty_below_mm: float = 8.0  # finger opening below this = nothing between the fingers
     lift_check_ms: float = 60.0  # wait this long at travel height before judging "still held"
+    open_tol_mm: float = 1.0  # fingers this close to the grasp opening count as open
 
 
 @dataclass
@@ -167,6 +177,8 @@ class PickMachine:
         self._last_move = None
         self._sent_stage = ""
         self._halt_at_ns = 0
+        self._search_ns = 0  # when the suction search started (0: not searching)
+        self._hold_z: float | None = None  # flange z where the search found the surface
         self._grasp_xyz = (math.nan, math.nan, math.nan)
         self._gripper = GripperOut(GripperMode.OPEN, job.opening_mm, 0.0) if job.tool == "gripper" \
             else GripperOut(GripperMode.OPEN, 130.0, 0.0)
@@ -203,12 +215,17 @@ class PickMachine:
                 return self._fail(now_ns, PickResult.OUT_OF_WINDOW, "the object left the pick window during the approach")
             x, y = job.track(now_ns + int(job.lead_ms * 1e6))
             cmds = self._move(x, y, job.travel_z, job.yaw_deg, travel)
-            if _dist(pos, (x, y, job.travel_z)) < max(t.reach_tol_mm, 8.0):
+            # the fingers must be open to the grasp width before going down: after a failed
+            # grasp they re-open from ~0 mm, and a finger still swinging out lands on the object
+            open_ = job.tool != "gripper" or inp.gripper.position_mm >= job.opening_mm - t.open_tol_mm
+            if _dist(pos, (x, y, job.travel_z)) < max(t.reach_tol_mm, 8.0) and open_:
                 self._enter("arrived", now_ns)
             return cmds
         if st is PickState.DESCEND:
             if now_ns > job.window_end_ns:
                 return self._fail(now_ns, PickResult.OUT_OF_WINDOW, "the object left the pick window during the descent")
+            if job.tool != "gripper" and job.search_z is not None:
+                return self._search(inp, now_ns)
             x, y = job.track(now_ns + int(job.lead_ms * 1e6))
             cmds = self._move(x, y, job.grasp_z, job.yaw_deg, t.approach_speed_pct * job.speed_scale)
             tx, ty = job.track(rb.t_ns)  # where the object was when the position was sampled
@@ -222,7 +239,8 @@ class PickMachine:
             return cmds
         if st is PickState.GRASP:
             x, y = job.track(now_ns + int(job.lead_ms * 1e6))
-            cmds = self._move(x, y, job.grasp_z, job.yaw_deg, t.approach_speed_pct * job.speed_scale)
+            z = job.grasp_z if self._hold_z is None else self._hold_z
+            cmds = self._move(x, y, z, job.yaw_deg, t.approach_speed_pct * job.speed_scale)
             dwell = now_ns - self.entered_ns
             if job.tool == "gripper":
                 if dwell >= job.close_ms * 1e6 and inp.gripper.t_ns >= self.entered_ns + int(job.close_ms * 1e6) \
@@ -277,6 +295,32 @@ class PickMachine:
                 self._finish(now_ns, *self.failure)
             return cmds
         return ()
+
+    def _search(self, inp: InputImage, now_ns: int) -> tuple[RobotCommand, ...]:
+        """Suction descent by vacuum sensing (see ``PickJob.search_z``)."""
+        job = self.job
+        assert job is not None and job.search_z is not None
+        t = self.tuning
+        rb = inp.robot
+        x, y = job.track(now_ns + int(job.lead_ms * 1e6))
+        if not self._search_ns:
+            cmds = self._move(x, y, job.search_z, job.yaw_deg, t.approach_speed_pct * job.speed_scale)
+            tx, ty = job.track(rb.t_ns)
+            if rb.z - job.search_z < t.grasp_tol_mm and math.hypot(rb.x - tx, rb.y - ty) < 3.0 * t.reach_tol_mm:
+                self._search_ns = now_ns
+                self._valve = True
+            return cmds
+        if inp.vacuum.pressure_kpa <= job.contact_kpa and inp.vacuum.t_ns > self._search_ns:
+            # the cup met a surface: stop there (a little into the bellows) and let it seal
+            self._hold_z = max(job.grasp_z, rb.z - job.press_mm)
+            self._grasp_xyz = (rb.x, rb.y, rb.z)
+            self._enter("touched", now_ns)
+            return self._move(x, y, self._hold_z, job.yaw_deg, job.search_speed_pct)
+        if abs(rb.z - job.grasp_z) < t.grasp_tol_mm and not rb.moving:
+            return self._fail(now_ns, PickResult.NO_VACUUM,
+                              f"no surface found: the cup searched down to z {job.grasp_z:.1f} "
+                              f"(vacuum {inp.vacuum.pressure_kpa:.1f} kPa)")
+        return self._move(x, y, job.grasp_z, job.yaw_deg, job.search_speed_pct)
 
     # -- scripted (reference policy) --------------------------------------------------------
     _sent_stage: str = ""

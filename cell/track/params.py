@@ -87,13 +87,15 @@ class RecipeView:
 
     @classmethod
     def from_config(cls, r: Any, pick_height_mm: float | None = None,
-                    gripper_height_mm: float = 15.0,
-                    suction_height_mm: float = 8.0) -> "RecipeView":
+                    gripper_height_mm: float = 10.0,
+                    suction_height_mm: float = 3.0) -> "RecipeView":
         """From a ``cell.config.Recipe`` (duck-typed: category, labels, tool, ... *_ms).
 
         The tool point's height above the belt is not in the recipe (no depth sensing): the
         fingertips must go well below an object's top, the cup must meet the top of a flat
-        object within its bellows travel, hence different defaults per tool."""
+        object within its bellows travel, hence different defaults per tool.  For suction the
+        height is the bottom of the cup's vacuum-sensing search (the pick machine stops on the
+        first surface), just above the belt so the flattest bag is found too."""
         if pick_height_mm is None:
             pick_height_mm = suction_height_mm if r.tool == "suction" else gripper_height_mm
         return cls(

@@ -535,7 +535,7 @@ def pick_job_kwargs(plan: PickPlan, belt: BeltTracker | None,
                     travel_z: float | None = None) -> dict[str, Any]:
     """The fields of ``cell.fsm.pick_machine.PickJob`` this plan determines (add ``bin_xyz``)."""
     c = plan.choice
-    return dict(
+    kw: dict[str, Any] = dict(
         target_id=plan.target_id, category=c.recipe, tool=c.tool, track=track_fn(plan, belt),
         yaw_deg=plan.r_deg, grasp_z=plan.flange[2],
         travel_z=plan.approach[2] if travel_z is None else travel_z,
@@ -545,6 +545,10 @@ def pick_job_kwargs(plan: PickPlan, belt: BeltTracker | None,
         release_ms=c.release_s * 1e3, speed_scale=c.speed_scale,
         lead_ms=plan.lead_ns / 1e6, bin_name=c.bin,
     )
+    if c.tool != GRIPPER:
+        # no depth sensing: the cup searches down from the travel height by vacuum
+        kw["search_z"] = kw["travel_z"]
+    return kw
 
 
 def make_policy(name: str, params: TrackParams, recipes: Mapping[str, RecipeView],
