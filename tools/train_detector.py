@@ -319,9 +319,10 @@ def train_yolo(args: argparse.Namespace) -> int:
         loss.backward()
         opt.step()
         step += 1
-        if est_steps is None and step == 20:
-            est_steps = int(budget / ((time.monotonic() - t0) / 20))
-            print(f"about {est_steps} steps in the budget", flush=True)
+        if step % 20 == 0:  # the host is shared: re-estimate the steps left in the budget
+            est_steps = int(step * budget / max(time.monotonic() - t0, 1e-3))
+            if step == 20:
+                print(f"about {est_steps} steps in the budget", flush=True)
         if est_steps:  # cosine decay over the estimated number of steps
             for gr in opt.param_groups:
                 gr["lr"] = 3e-3 * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, step / est_steps))))

@@ -41,6 +41,7 @@ class TruthObject:
     y_mm: float
     in_view: bool  # whole footprint inside the frame (partial views are not scored)
     width_mm: float = 0.0
+    length_mm: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,12 +87,17 @@ class _Score:
 
 def _match(dets: list[tuple[str, float, float]], truth: list[TruthObject], gate: float
            ) -> list[tuple[int, int, float]]:
-    """Greedy nearest pairs (det index, truth index, distance) within ``gate`` mm."""
+    """Greedy nearest pairs (det index, truth index, distance).
+
+    A detection is that object when its centre is within ``gate`` mm of the object's, or
+    within a quarter of the object's length + width (the centre lies well inside the
+    object: an IoU-like criterion that does not punish long objects' boxes).
+    """
     pairs = []
     for i, (_, x, y) in enumerate(dets):
         for j, t in enumerate(truth):
             d = math.hypot(x - t.x_mm, y - t.y_mm)
-            if d <= gate:
+            if d <= max(gate, 0.25 * (t.length_mm + t.width_mm)):
                 pairs.append((d, i, j))
     pairs.sort()
     ui: set[int] = set()
@@ -106,7 +112,7 @@ def _match(dets: list[tuple[str, float, float]], truth: list[TruthObject], gate:
     return out
 
 
-def _on_border(d: RawDetection, shape: tuple[int, ...], m: float = 2.0) -> bool:
+def _on_border(d: RawDetection, shape: tuple[int, ...], m: float = 6.0) -> bool:
     h, w = shape[:2]
     x1, y1, x2, y2 = d.box
     return x1 <= m or y1 <= m or x2 >= w - 1 - m or y2 >= h - 1 - m

@@ -51,7 +51,7 @@ class ClassicalConfig:
     split_min_width_px: float = 36.0  # … and object-wide (a bottle's neck is not)
     split_part_solidity: float = 0.93  # parts this convex are separate objects …
     split_colour_min: float = 25.0  # … or parts this different in colour (Lab L1)
-    k: int = 7
+    k: int = 15
     model: str = ""  # learnt feature model (.npz); "" = the shipped one, "none" = no model
     # Learnt classes that are not targets (leaves, scraps, belt stains): never reported.
     ignore: tuple[str, ...] = ("distractor",)

@@ -78,7 +78,8 @@ class SimFeed:
             near = bool((uv[:, 0] > -50).any() and (uv[:, 0] < self._w + 50).any())
             if not near:
                 continue
-            out.append(TruthObject(o.oid, o.label, float(x), float(y), inside, float(o.width)))
+            out.append(TruthObject(o.oid, o.label, float(x), float(y), inside, float(o.width),
+                                   float(o.length)))
         return tuple(out)
 
     def frame(self, t_s: float) -> FeedFrame:

@@ -180,5 +180,5 @@ class SynthFeed:
             r = o.long_mm / 2 + 2
             truth.append(TruthObject(o.oid, o.label, o.x_mm, o.y_mm,
                                      r < o.x_mm < w_mm - r and r < o.y_mm < h_mm - r,
-                                     o.short_mm))
+                                     o.short_mm, o.long_mm))
         return FeedFrame(img, self._t0 + int(t_s * 1e9), tuple(truth))
