@@ -6,5 +6,5 @@ priority: 4
 bin: plastic
 tool: suction
 suction: {target_kpa: -70, weakest_kpa: -60, strongest_kpa: -80, timeout_ms: 600, dwell_ms: 200}
-release_ms: 150
+release_ms: 80
 speed_scale: 1.0

@@ -6,5 +6,5 @@ priority: 5
 bin: paper
 tool: suction
 suction: {target_kpa: -70, weakest_kpa: -60, strongest_kpa: -80, timeout_ms: 600, dwell_ms: 200}
-release_ms: 150
+release_ms: 80
 speed_scale: 1.0

@@ -5,6 +5,6 @@ enabled: true
 priority: 7
 bin: glass_metal
 tool: gripper
-gripper: {force_n: 20, opening_margin: 0.10, close_ms: 300}
-release_ms: 200
+gripper: {force_n: 20, opening_margin: 0.10, close_ms: 200}
+release_ms: 120
 speed_scale: 0.6

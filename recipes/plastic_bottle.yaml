@@ -5,6 +5,6 @@ enabled: true
 priority: 6
 bin: plastic
 tool: gripper
-gripper: {force_n: 10, opening_margin: 0.10, close_ms: 300}
-release_ms: 150
+gripper: {force_n: 10, opening_margin: 0.10, close_ms: 150}
+release_ms: 80
 speed_scale: 1.0

@@ -39,10 +39,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy", default=None)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--all", action="store_true", help="print successful picks too")
+    ap.add_argument("--calib", default="sim", help="sim (calibrate on the scenario, as the bench) | file")
     ap.add_argument("--dump", default="", help="write one JSON line per pick to this file")
     a = ap.parse_args(argv)
     sc = load(f"cell/sim/scenarios/{a.scenario}.yaml")
-    calib = load_calibration("var/calibration.yaml")
+    if a.calib == "file":
+        calib = load_calibration("var/calibration.yaml")
+    else:  # as the benchmark does: the cell calibrates itself on this scenario first
+        from cell.bench.simcalib import run_sim_calibration
+        calib = run_sim_calibration(sc, 101).calib
     cfg = load_config("cell.yaml")
     cell = LockstepCell(cfg, sc, calib, seed=a.seed, policy=a.policy, keep_events=True)
     world = cell.sim.world
@@ -124,7 +129,9 @@ def main(argv: list[str] | None = None) -> int:
             if tr["tool"] == "gripper":
                 line += f" tr_along={tr['err_along_mm']:+5.1f} tr_across={tr['err_across_mm']:+6.1f} depth={tr['depth_mm']:5.1f}"
             else:
-                line += f" cup=({tr['err_along_mm']:+5.1f},{tr['err_across_mm']:+5.1f}) vac={tr['vacuum_kpa']:.0f}"
+                f = lambda v, fmt: format(v, fmt) if isinstance(v, (int, float)) else "-"  # noqa: E731
+                line += (f" cup=({f(tr['err_along_mm'], '+5.1f')},{f(tr['err_across_mm'], '+5.1f')})"
+                         f" vac={f(tr['vacuum_kpa'], '.0f')}")
         else:
             line += " truth=(no attempt)"
         if obj is not None:
@@ -137,6 +144,15 @@ def main(argv: list[str] | None = None) -> int:
                 line += f" w_est={rec['w_est']:.0f} w={obj.width:.0f} l={obj.length:.0f}"
         line += f" | {d['reason'][:50]}"
         print(line)
+    ph: dict[str, list] = collections.defaultdict(list)
+    for d in done:
+        for k, v in d["phases_ms"]:
+            ph[k].append(v)
+        ph["total"].append((d["t_end_ns"] - d["t_start_ns"]) / 1e6)
+    print("phases (mean ms):", {k: round(sum(v) / len(v)) for k, v in ph.items()})
+    if len(done) > 1:
+        gaps = [(b["t_start_ns"] - a["t_end_ns"]) / 1e6 for a, b in zip(done, done[1:])]
+        print(f"idle between picks: mean {sum(gaps)/len(gaps):.0f} ms, cycle {(done[-1]['t_end_ns']-done[0]['t_start_ns'])/1e6/len(done):.0f} ms")
     for k, v in stats.items():
         if v:
             v = sorted(v)

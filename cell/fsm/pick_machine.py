@@ -77,6 +77,11 @@ class PickJob:
     # first says the cup touched a surface (``contact_kpa``), ``press_mm`` further into the
     # bellows.  None: go straight to ``grasp_z`` (a known height).
     search_z: float | None = None
+    # the object enters the pick window at this time (0: already in it): the robot may wait
+    # above the entry point, but it must not descend before ``descend_at_ns`` nor close on the
+    # object before it is there
+    descend_at_ns: int = 0
+    track_from_ns: int = 0
     search_speed_pct: float = 6.0
     contact_kpa: float = -10.0
     press_mm: float = 2.0
@@ -97,6 +102,7 @@ class PickTuning:
     empty_below_mm: float = 8.0  # finger opening below this = nothing between the fingers
     lift_check_ms: float = 60.0  # wait this long at travel height before judging "still held"
     open_tol_mm: float = 1.0  # fingers this close to the grasp opening count as open
+    yaw_tol_deg: float = 0.3  # flange yaw this close to the job's counts as there
 
 
 @dataclass
@@ -218,7 +224,8 @@ class PickMachine:
             # the fingers must be open to the grasp width before going down: after a failed
             # grasp they re-open from ~0 mm, and a finger still swinging out lands on the object
             open_ = job.tool != "gripper" or inp.gripper.position_mm >= job.opening_mm - t.open_tol_mm
-            if _dist(pos, (x, y, job.travel_z)) < max(t.reach_tol_mm, 8.0) and open_:
+            if _dist(pos, (x, y, job.travel_z)) < max(t.reach_tol_mm, 8.0) and open_ \
+                    and now_ns >= job.descend_at_ns:
                 self._enter("arrived", now_ns)
             return cmds
         if st is PickState.DESCEND:
@@ -229,7 +236,8 @@ class PickMachine:
             x, y = job.track(now_ns + int(job.lead_ms * 1e6))
             cmds = self._move(x, y, job.grasp_z, job.yaw_deg, t.approach_speed_pct * job.speed_scale)
             tx, ty = job.track(rb.t_ns)  # where the object was when the position was sampled
-            if abs(rb.z - job.grasp_z) < t.grasp_tol_mm and math.hypot(rb.x - tx, rb.y - ty) < t.reach_tol_mm:
+            if abs(rb.z - job.grasp_z) < t.grasp_tol_mm and math.hypot(rb.x - tx, rb.y - ty) < t.reach_tol_mm \
+                    and rb.t_ns >= job.track_from_ns:
                 self._grasp_xyz = (rb.x, rb.y, rb.z)
                 if job.tool == "gripper":
                     self._gripper = GripperOut(GripperMode.CLOSE, 0.0, job.force_n)
@@ -306,7 +314,10 @@ class PickMachine:
         if not self._search_ns:
             cmds = self._move(x, y, job.search_z, job.yaw_deg, t.approach_speed_pct * job.speed_scale)
             tx, ty = job.track(rb.t_ns)
-            if rb.z - job.search_z < t.grasp_tol_mm and math.hypot(rb.x - tx, rb.y - ty) < 3.0 * t.reach_tol_mm:
+            # on the object, yaw settled (the cup swings 2.7 mm per degree at 157 mm): a tall
+            # object is touched as soon as the valve opens, and the cup stays where it touched
+            if rb.z - job.search_z < t.grasp_tol_mm and math.hypot(rb.x - tx, rb.y - ty) < t.reach_tol_mm \
+                    and abs(_wrap180(rb.r - job.yaw_deg)) < t.yaw_tol_deg and rb.t_ns >= job.track_from_ns:
                 self._search_ns = now_ns
                 self._valve = True
             return cmds
@@ -433,6 +444,10 @@ def outcome_event(o: PickOutcome) -> Event:
         ("target", o.target_id), ("category", o.category), ("tool", o.tool), ("result", o.result.value),
         ("reason", o.reason), ("t_start_ns", o.t_start_ns), ("t_end_ns", o.t_end_ns),
         ("phases_ms", tuple(sorted(o.phases_ms.items()))), ("grasp_xyz", o.grasp_xyz), ("bin", o.bin_name)))
+
+
+def _wrap180(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
 
 
 def _dist(a: tuple[float, float, float], b: tuple[float, float, float]) -> float:

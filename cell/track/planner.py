@@ -57,7 +57,7 @@ def workspace_from_config(cfg: Any) -> Any:
 
 class TrackingPlanner:
     def __init__(self, cfg: Any, calibration: Any, *, policy: str | None = None,
-                 tools: ToolGeometry | None = None, start_wait_s: float = 0.05,
+                 tools: ToolGeometry | None = None, start_wait_s: float = 1.5,
                  early_s: float = 0.08,
                  **param_overrides: Any) -> None:
         self.cfg = cfg
@@ -72,9 +72,8 @@ class TrackingPlanner:
             in_workspace=workspace_from_config(cfg))
         self.plan: PickPlan | None = None  # the pick running now
         self.retries = int(cfg.policy.retries)
-        # the pick machine chases the object from the start and closes on arrival, so a plan
-        # that would wait for the object to enter the window is only started once the wait
-        # is this short (until then the robot stays where it is)
+        # a plan that would wait longer than this for its object to enter the window is not
+        # started yet (the robot stays where it is; something better may come)
         self.start_wait_s = start_wait_s
         self.early_ns = int(early_s * 1e9)  # how much faster than planned the robot may be
 
@@ -97,10 +96,8 @@ class TrackingPlanner:
         plan = trk.policy.choose(now_ns, inp.robot, trk.table, trk.belt)
         if plan is None or plan.wait_s > self.start_wait_s:
             return None
-        if plan.t_window_ns > plan.t_intercept_ns - self.early_ns:
-            # the job's track() holds still until the object enters the window; a robot a
-            # little faster than the estimate would close there before the object arrives
-            return None
+        # a plan that meets the object at the window entry pre-positions the robot there: the
+        # job (descend_at_ns / track_from_ns) keeps it from descending or closing too early
         bin_ = self.cfg.bins.get(plan.choice.bin)
         if bin_ is None:  # a recipe or reject bin the cell does not have: do not pick it
             trk.table.mark_missed(plan.target_id, f"no bin {plan.choice.bin!r}", now_ns)

@@ -545,6 +545,10 @@ def pick_job_kwargs(plan: PickPlan, belt: BeltTracker | None,
         release_ms=c.release_s * 1e3, speed_scale=c.speed_scale,
         lead_ms=plan.lead_ns / 1e6, bin_name=c.bin,
     )
+    if plan.stream and plan.t_window_ns > plan.t_plan_ns:
+        # pre-positioned ahead of the object: wait above the entry point, descend in time
+        kw["track_from_ns"] = plan.t_window_ns
+        kw["descend_at_ns"] = plan.t_window_ns - (plan.t_intercept_ns - plan.t_descend_ns)
     if c.tool != GRIPPER:
         # no depth sensing: the cup searches down from the travel height by vacuum
         kw["search_z"] = kw["travel_z"]

@@ -48,7 +48,12 @@ def test_tracking_planner_end_to_end(cfg):
     assert pl.target_count() == 1
     # tracked at the belt's speed once in the window, held at the entry point before
     tw = pl.plan.t_window_ns
-    assert tw <= pl.plan.t_intercept_ns - pl.early_ns
+    # started before the object is in the window: it must not descend / close before it is
+    if tw > pl.plan.t_plan_ns:
+        assert job.track_from_ns == tw and job.descend_at_ns <= tw
+        assert job.descend_at_ns >= pl.plan.t_plan_ns
+    else:
+        assert job.track_from_ns == 0 and job.descend_at_ns == 0
     x1, y1 = job.track(tw)
     x2, y2 = job.track(tw + 1_000_000_000)
     assert math.hypot(x2 - x1, y2 - y1) == pytest.approx(v, rel=0.01)
