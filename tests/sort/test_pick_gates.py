@@ -1,0 +1,119 @@
+"""Pick-machine behaviours the sorting benchmark depends on, driven scan by scan.
+
+A tiny robot stand-in follows the last move at a fixed speed; the tool inputs are scripted."""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+from cell.fsm.pick_machine import PickJob, PickMachine, PickResult, PickState, PickTuning
+from cell.image import GripperIn, Health, InputImage, RobotIn, RobotOp, VacuumIn
+
+MS = 1_000_000
+BELT_Z = -970.0
+
+
+class FakeRobot:
+    def __init__(self, x=0.0, y=0.0, z=-880.0, r=0.0, speed=2000.0):
+        self.p = [x, y, z, r]
+        self.goal = list(self.p)
+        self.speed = speed  # mm/s, straight line
+
+    def apply(self, cmds):
+        for c in cmds:
+            if c.op is RobotOp.MOVE:
+                self.goal = [c.x, c.y, c.z, c.r]
+
+    def step(self, dt):
+        d = [g - p for g, p in zip(self.goal[:3], self.p[:3])]
+        n = math.sqrt(sum(v * v for v in d))
+        k = min(1.0, self.speed * dt / n) if n > 0 else 1.0
+        self.p[:3] = [p + k * v for p, v in zip(self.p[:3], d)]
+        dr = self.goal[3] - self.p[3]  # yaw turns at 100 °/s: slower than the xyz move here
+        self.p[3] += max(-100.0 * dt, min(100.0 * dt, dr))
+
+    def moving(self):
+        return any(abs(g - p) > 1e-6 for g, p in zip(self.goal, self.p))
+
+
+def job(tool="suction", **kw):
+    base = dict(target_id=1, category="carton", tool=tool, track=lambda t: (100.0, 0.0), yaw_deg=0.0,
+                grasp_z=BELT_Z + 3.0, travel_z=-880.0, bin_xyz=(-300.0, 0.0, -810.0),
+                window_end_ns=10_000 * MS, opening_mm=70.0, bin_name="paper")
+    base.update(kw)
+    return PickJob(**base)
+
+
+def run(j, vacuum_at_z=None, finger_mm=lambda now: 70.0, until=None, scans=2000):
+    """Scan every 2 ms; the vacuum reads -75 kPa once the valve is on and the flange z is at or
+    below ``vacuum_at_z`` (a surface there) and stays sealed until the valve closes, else -2 kPa.  Returns (machine, trace)."""
+    m = PickMachine(PickTuning())
+    rb = FakeRobot()
+    now = 1000 * MS
+    m.start(j, now, 0)
+    trace = []
+    sealed = False
+    for _ in range(scans):
+        now += 2 * MS
+        rb.step(0.002)
+        x, y, z, r = rb.p
+        # a seal made on the surface holds (the object comes along) while the valve is on
+        sealed = m.valve and (sealed or (vacuum_at_z is not None and z <= vacuum_at_z + 1e-6))
+        kpa = -75.0 if sealed else (-2.0 if m.valve else 0.0)
+        inp = InputImage(robot=RobotIn(x, y, z, r, now, rb.moving(), True, health=Health.OK),
+                         gripper=GripperIn(position_mm=finger_mm(now), moving=False, t_ns=now, health=Health.OK),
+                         vacuum=VacuumIn(m.valve, kpa, now, Health.OK))
+        cmds = m.update(inp, now)
+        rb.apply(cmds)
+        trace.append((now, m.current, z, m.valve, r))
+        if until is not None and until(m):
+            break
+        if m.outcome is not None:
+            break
+    return m, trace
+
+
+def test_suction_search_stops_on_the_surface_it_finds():
+    top = BELT_Z + 40.0 + 20.0  # flange z where the cup (20 mm below it) meets a 40 mm carton
+    m, trace = run(job(search_z=-880.0), vacuum_at_z=top)
+    assert m.outcome is not None and m.outcome.result is PickResult.OK
+    grasp_z = [z for _, st, z, _, _ in trace if st is PickState.GRASP]
+    # held near the surface (a little into the bellows), never driven down to the search end
+    assert grasp_z and min(grasp_z) > BELT_Z + 3.0 + 10.0
+    assert abs(min(grasp_z) - top) < 6.0
+
+
+def test_suction_search_without_a_surface_ends_no_vacuum():
+    m, trace = run(job(search_z=-880.0), vacuum_at_z=None)
+    assert m.outcome is not None and m.outcome.result is PickResult.NO_VACUUM
+    assert "no surface" in m.outcome.reason
+    assert min(z for _, _, z, _, _ in trace) < BELT_Z + 3.0 + 2.0  # it did search to the end
+
+
+def test_fingers_must_be_open_before_the_descent():
+    opened = 1000 * MS + 400 * MS  # the fingers reach the opening only at this time
+
+    def fingers(now):
+        return 70.0 if now >= opened else 30.0
+
+    m, trace = run(job("gripper", grasp_z=BELT_Z + 10.0), finger_mm=fingers,
+                   until=lambda m: m.current is PickState.GRASP)
+    first_descend = min(t for t, st, _, _, _ in trace if st is PickState.DESCEND)
+    assert first_descend >= opened
+
+
+def test_no_descent_or_close_before_the_object_enters_the_window():
+    enter = 1000 * MS + 600 * MS
+    j = job("gripper", grasp_z=BELT_Z + 10.0, track_from_ns=enter, descend_at_ns=enter - 100 * MS)
+    m, trace = run(j, until=lambda m: m.current is PickState.GRASP)
+    assert min(t for t, st, _, _, _ in trace if st is PickState.DESCEND) >= enter - 100 * MS
+    assert min(t for t, st, _, _, _ in trace if st is PickState.GRASP) >= enter
+
+
+def test_suction_search_waits_for_the_flange_yaw():
+    # the stand-in turns 100 °/s, so 45° take longer than the move over the object; a tall
+    # object is touched as soon as the valve opens, so the valve waits for the yaw
+    m, trace = run(replace(job(search_z=-880.0), yaw_deg=45.0), vacuum_at_z=BELT_Z + 60.0)
+    assert m.outcome is not None and m.outcome.result is PickResult.OK
+    first_valve = next(r for _, _, _, v, r in trace if v)
+    assert abs(first_valve - 45.0) < 0.5
