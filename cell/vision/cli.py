@@ -38,7 +38,8 @@ def _bench(args: argparse.Namespace) -> int:
     from cell.vision.filter import FilterConfig
 
     feed = make_feed(args.source, args.scenario, args.seed)
-    det = make_detector(args.detector, args.model, args.labels, args.threads)
+    det = make_detector(args.detector, args.model, args.labels, args.threads,
+                        conf=args.min_confidence)
     fcfg = FilterConfig(belt_speed_mm_s=feed.belt_speed_mm_s,
                         belt_direction_deg=feed.belt_direction_deg, emit=args.emit,
                         min_confidence=args.min_confidence,

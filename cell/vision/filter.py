@@ -54,13 +54,16 @@ class FilterConfig:
     border_margin_px: float = 6.0  # boxes this close to the frame edge are partial views
     merge_gate_mm: float = 25.0
     min_hits: int = 2
-    max_missed: int = 2  # frames without a view before an object is closed
+    max_missed: int = 15  # frames without a view before an object is closed (1 s at 15 fps:
+    # with the belt speed known, a briefly missed object is found again where it should be)
     emit: str = "settled"  # "confirm" | "settled" | "exit"
     settle_mm: float = 200.0
     # Camera centre in the plane frame (x, y, height above the belt); None = no parallax fix.
     camera_centre_mm: tuple[float, float, float] | None = None
     parallax: str = "auto"  # "auto" (motion, else prior) | "prior" | "off"
     parallax_span_mm: float = 120.0
+    parallax_max_resid_mm: float = 2.0  # along-belt fit residual (std) for the motion estimate
+    max_height_mm: float = 150.0  # taller outlines are not believed
     # Outline height above the belt per label: a × width + b (mm); "*" for the rest.
     height_prior: tuple[tuple[str, float, float], ...] = (
         ("plastic_bottle", 0.8, 0.0), ("glass_bottle", 0.8, 0.0), ("metal_can", 0.8, 0.0),
@@ -292,9 +295,13 @@ class TargetFilter:
         if (self.cfg.parallax == "auto" and self._v_known and speed > 1.0 and len(tr.ts) >= 6
                 and self._span(tr) >= self.cfg.parallax_span_mm):
             t = np.array(tr.ts)
-            slope = float(np.polyfit(t - t.mean(), np.array(tr.along), 1)[0])
-            k = slope / speed
-            if 1.0 - 1e-3 <= k <= H / (H - 0.6 * H):  # plausible: 0 .. 0.6 H tall
+            a = np.array(tr.along)
+            coef = np.polyfit(t - t.mean(), a, 1)
+            resid = float(np.std(a - np.polyval(coef, t - t.mean())))
+            k = float(coef[0]) / speed
+            # Plausible (0 .. max_height tall) and a clean fit; noisy views use the prior.
+            if (1.0 - 1e-3 <= k <= H / (H - self.cfg.max_height_mm)
+                    and resid <= self.cfg.parallax_max_resid_mm):
                 return max(k, 1.0), "motion"
         h = self.prior_height(label, tr.best.width_mm)
         return H / (H - min(h, 0.6 * H)), "prior"

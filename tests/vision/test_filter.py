@@ -51,7 +51,7 @@ def test_duplicates_across_frames_merge_with_class_vote():
     f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit"), p2p)
     labels = ["metal_can", "metal_can", "plastic_bottle", "metal_can", "metal_can"]
     frames = [[box_at(60 + 10 * i, 150, label=lab)] for i, lab in enumerate(labels)]
-    out = run(f, frames + [[]] * 3)
+    out = run(f, frames + [[]] * 20)
     assert len(out) == 1
     d = out[0]
     assert d.label == "metal_can" and d.confidence == pytest.approx(0.9 * 4 / 5)
@@ -76,7 +76,7 @@ def test_touching_objects_stay_apart():
         x = 80 + 10 * i
         frames.append([box_at(x, 100, label="metal_can"), box_at(x, 180, label="carton"),
                        box_at(x + 40, 100, w_mm=40, label="fruit")])
-    out = run(f, frames + [[]] * 3)
+    out = run(f, frames + [[]] * 20)
     assert sorted((d.label, round(d.y_mm)) for d in out) == [
         ("carton", 180), ("fruit", 100), ("metal_can", 100)]
     assert len({d.track_id for d in out}) == 3
@@ -86,7 +86,7 @@ def test_object_entering_and_leaving_view():
     f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit", min_hits=2), p2p)
     # Enters at the left edge (partial views are rejected), crosses, leaves on the right.
     out = []
-    for i in range(45):
+    for i in range(65):
         x_mm = -20 + 10 * i
         d = box_at(x_mm, 150)
         vis = d.box[2] > 0 and d.box[0] < 800
@@ -105,15 +105,15 @@ def test_unknown_speed_is_estimated():
     # 12 mm per frame with a 25 mm gate and no speed given: matching still works and
     # the estimate converges to the belt speed (120 mm/s).
     f = TargetFilter(FilterConfig(emit="exit"), p2p)
-    out = run(f, [[box_at(40 + 12 * i, 150)] for i in range(25)] + [[]] * 3)
+    out = run(f, [[box_at(40 + 12 * i, 150)] for i in range(25)] + [[]] * 20)
     assert len(out) == 1
     assert f.velocity_mm_s[0] == pytest.approx(120.0, rel=0.05)
     # Known speed lets a coarse frame rate (40 mm per frame) merge too; without it
     # every frame would be a new object.
     fk = TargetFilter(FilterConfig(belt_speed_mm_s=400.0, emit="exit"), p2p)
-    assert len(run(fk, [[box_at(40 + 40 * i, 150)] for i in range(8)] + [[]] * 3)) == 1
+    assert len(run(fk, [[box_at(40 + 40 * i, 150)] for i in range(8)] + [[]] * 20)) == 1
     fu = TargetFilter(FilterConfig(emit="exit", min_hits=1), p2p)
-    assert len(run(fu, [[box_at(40 + 40 * i, 150)] for i in range(8)] + [[]] * 3)) == 8
+    assert len(run(fu, [[box_at(40 + 40 * i, 150)] for i in range(8)] + [[]] * 20)) == 8
 
 
 def test_roi_size_and_class_confidence():
@@ -162,7 +162,7 @@ def test_parallax_from_motion_and_prior(mode):
         true_pos.append((x, y))
         qx, qy = N[0] + k * (x - N[0]), N[1] + k * (y - N[1])
         frames.append([box_at(qx, qy, w_mm=60 * k, l_mm=120 * k)])
-    out = run(f, frames + [[]] * 3)
+    out = run(f, frames + [[]] * 20)
     assert len(out) == 1
     d = out[0]
     i = d.t_exposure_ns // DT - 1
@@ -170,5 +170,5 @@ def test_parallax_from_motion_and_prior(mode):
     assert (d.width_mm, d.length_mm) == pytest.approx((60.0, 120.0), abs=0.3)
     # Without the camera centre the outline's apparent position is off by several mm.
     f0 = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit"), p2p)
-    d0 = run(f0, frames + [[]] * 3)[0]
+    d0 = run(f0, frames + [[]] * 20)[0]
     assert abs(d0.y_mm - 100.0) > 2.5
