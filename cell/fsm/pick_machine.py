@@ -71,6 +71,7 @@ class PickJob:
     speed_scale: float = 1.0
     lead_ms: float = 0.0  # aim this far ahead of the object to cancel servo lag
     bin_name: str = ""
+    bin_yaw_deg: float | None = None  # flange yaw over the bin (None: keep the grasp yaw)
     # Suction without depth sensing: the cup's height over an object is not known (a carton is
     # 25-75 mm tall), so the cup searches for it: from ``search_z`` (flange z) down towards
     # ``grasp_z`` at ``search_speed_pct`` with the valve on, and stops where the vacuum sensor
@@ -281,8 +282,9 @@ class PickMachine:
             return cmds
         if st is PickState.PLACE:
             bx, by, bz = job.bin_xyz
-            cmds = self._move(bx, by, bz, job.yaw_deg, travel)
-            if _dist(pos, job.bin_xyz) < t.reach_tol_mm:
+            br = job.yaw_deg if job.bin_yaw_deg is None else job.bin_yaw_deg
+            cmds = self._move(bx, by, bz, br, travel)
+            if _dist(pos, job.bin_xyz) < t.reach_tol_mm and abs(_wrap180(rb.r - br)) < 1.0:
                 if not self._holding(inp):
                     return self._fail(now_ns, PickResult.DROPPED, "object lost on the way to the bin")
                 self._gripper = GripperOut(GripperMode.OPEN, job.opening_mm if job.tool == "gripper" else 130.0, 0.0)

@@ -141,6 +141,7 @@ class ToolPhysics:
         self.grip_width = 0.0
         self.slip_at_z: float | None = None  # a weakly held object falls above this tool z
         self._closing_from: float | None = None  # opening when the current close began
+        self._close_above = False  # the current close began with the fingertips above everything
         self._last_key: tuple = ()
         self._close_target: WasteObject | None = None
         self._close_ok = False
@@ -200,6 +201,7 @@ class ToolPhysics:
             self._last_key = key
             self._closing_from = None
             self._close_target = None
+            self._close_above = False
         if self.held is not None and self.held_by == "gripper":
             if not closing and target > self.grip_width + sp.clearance_mm:
                 self._drop(world, t_ns, "released")  # fingers open past the object: it falls
@@ -211,11 +213,16 @@ class ToolPhysics:
                 self._drop(world, t_ns, "slipped")  # came out of the fingers on the lift
                 self._close_target = None
         else:
-            if closing and self._closing_from is None and self.opening > target + 1e-6:
+            if closing and self.opening > target + 1e-6 and (
+                    self._closing_from is None or (self._close_above and self._close_target is None)):
+                # a close judged while the fingertips were above everything is judged again
+                # until they come down over an object (a narrowing started high up and still
+                # running when the fingers reach the object must not pass through it)
                 self._begin_close(world, t_ns, g, cmd)
             if not closing:
                 self._closing_from = None
                 self._close_target = None
+                self._close_above = False
                 self.push_stopped = False
             step = sp.finger_speed_mm_s * dt
             if abs(target - self.opening) <= step:
@@ -241,6 +248,7 @@ class ToolPhysics:
         sp = self.spec
         self._closing_from = self.opening
         self._close_target = None
+        self._close_above = True
         gx, gy, gz, ga = g
         obj, ex, ey = world.object_at(gx, gy, self.opening / 2 + 40.0)
         if obj is None:
@@ -248,6 +256,7 @@ class ToolPhysics:
         depth = obj.top_z - gz
         if depth <= 0:
             return  # fingertips above everything: closing on air, no attempt on anything
+        self._close_above = False
         ca, sa = _rot2(ga)
         e_a = ex * ca + ey * sa  # object centre from the fingertip centre, along the closing axis
         e_c = -ex * sa + ey * ca  # and across it

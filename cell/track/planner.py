@@ -109,7 +109,28 @@ class TrackingPlanner:
             policy, belt = trk.policy, trk.belt
             kw.update(script=lambda stage, now, robot: policy.move_for(plan, Stage(stage), now, belt, robot),
                       tick=policy.tick_ok)
-        return PickJob(bin_xyz=tuple(bin_.at), **kw)
+        bin_xyz, bin_yaw = self._over_bin(plan, tuple(bin_.at))
+        return PickJob(bin_xyz=bin_xyz, bin_yaw_deg=bin_yaw, **kw)
+
+    def _over_bin(self, plan: Any, at: tuple[float, float, float]
+                  ) -> tuple[tuple[float, float, float], float | None]:
+        """Flange pose that puts the *tool point* (where the object hangs) over the bin: the
+        cup is 157 mm off the flange, so the flange yaw is chosen (nearest the grasp yaw) for
+        a flange pose inside the workspace.  The gripper's tool point is the flange axis."""
+        from cell.track.tools import SUCTION, flange_for
+
+        if plan.choice.tool != SUCTION:
+            return at, None
+        pol = self.tracking.policy
+        best = None
+        for k in range(72):  # 5° steps, nearest the grasp yaw first
+            r = plan.r_deg + (5.0 * ((k + 1) // 2) * (1 if k % 2 else -1))
+            r = (r + 180.0) % 360.0 - 180.0
+            fx, fy, fz, _ = flange_for(SUCTION, *at, r, pol.tools)
+            if pol.in_workspace(fx, fy, fz):
+                best = ((fx, fy, fz), r)
+                break
+        return best if best is not None else (at, None)
 
     def finished(self, outcome: Any, now_ns: int) -> None:
         table = self.tracking.table
