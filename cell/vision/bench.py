@@ -42,6 +42,7 @@ class TruthObject:
     in_view: bool  # whole footprint inside the frame (partial views are not scored)
     width_mm: float = 0.0
     length_mm: float = 0.0
+    edge_px: float = math.inf  # distance of its outline from the frame edge (px)
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,7 +113,7 @@ def _match(dets: list[tuple[str, float, float]], truth: list[TruthObject], gate:
     return out
 
 
-def _on_border(d: RawDetection, shape: tuple[int, ...], m: float = 6.0) -> bool:
+def _on_border(d: RawDetection, shape: tuple[int, ...], m: float) -> bool:
     h, w = shape[:2]
     x1, y1, x2, y2 = d.box
     return x1 <= m or y1 <= m or x2 >= w - 1 - m or y2 >= h - 1 - m
@@ -164,17 +165,24 @@ def run_bench(feed: Feed, detector: Detector, seconds: float = 20.0,
         truth_at[fr.t_exposure_ns] = fr.truth
         for tr in fr.truth:
             labels_of[tr.oid] = tr.label
-            if tr.in_view and tr.label not in DISTRACTORS:
+            if tr.in_view and tr.edge_px > fcfg.border_margin_px + 1.0 \
+                    and tr.label not in DISTRACTORS:
                 seen_full[tr.oid] = seen_full.get(tr.oid, 0) + 1
         # Per-view scoring: full views only; detections on partial objects are ignored.
-        scored = [d for d in raws if not _on_border(d, fr.image.shape)]
+        # Same rule as the filter: boxes near the edge are partial views; an object is
+        # scored only when its whole outline is clear of that margin.
+        margin = fcfg.border_margin_px
+        scored = [d for d in raws if not _on_border(d, fr.image.shape, margin)]
         dpos = [(d.label, *feed.pixel_to_plane(d.cx, d.cy)) for d in scored]
         m = _match(dpos, list(fr.truth), gate_mm)
         matched_d = {a for a, _, _ in m}
         matched_t = {b for _, b, _ in m}
+        def full(tr: TruthObject) -> bool:
+            return tr.in_view and tr.edge_px > margin + 1.0
+
         for a, b, dist in m:
             tr = fr.truth[b]
-            if not tr.in_view:
+            if not full(tr):
                 continue
             if tr.label in DISTRACTORS:
                 view.fp += 1
@@ -186,7 +194,7 @@ def run_bench(feed: Feed, detector: Detector, seconds: float = 20.0,
             key = (tr.label, lab)
             view.confusion[key] = view.confusion.get(key, 0) + 1
         view.fp += len(scored) - len(matched_d)
-        view.fn += sum(1 for j, tr in enumerate(fr.truth) if tr.in_view and j not in matched_t
+        view.fn += sum(1 for j, tr in enumerate(fr.truth) if full(tr) and j not in matched_t
                        and tr.label not in DISTRACTORS)
     emitted.extend(filt.flush())
     # Per-object scoring of the filter's output, at each output's exposure time.

@@ -38,6 +38,8 @@ def _bench(args: argparse.Namespace) -> int:
     from cell.vision.filter import FilterConfig
 
     feed = make_feed(args.source, args.scenario, args.seed)
+    if args.min_confidence is None:  # the operating point of each detector
+        args.min_confidence = 0.5 if args.detector == "onnx" else 0.3
     det = make_detector(args.detector, args.model, args.labels, args.threads,
                         conf=args.min_confidence)
     fcfg = FilterConfig(belt_speed_mm_s=feed.belt_speed_mm_s,
@@ -68,6 +70,7 @@ def register_bench(bench_sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=20.0, help="seconds of camera time")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--emit", choices=("confirm", "settled", "exit"), default="settled")
-    p.add_argument("--min-confidence", type=float, default=0.3)
+    p.add_argument("--min-confidence", type=float, default=None,
+                   help="operating confidence (default 0.3 classical, 0.5 onnx)")
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.set_defaults(func=_bench)

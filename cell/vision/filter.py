@@ -51,7 +51,7 @@ class FilterConfig:
     min_confidence: float = 0.3
     class_confidence: tuple[tuple[str, float], ...] = ()  # per-label overrides
     labels: tuple[str, ...] = ()  # accepted labels; empty = all
-    border_margin_px: float = 6.0  # boxes this close to the frame edge are partial views
+    border_margin_px: float = 4.0  # boxes this close to the frame edge are partial views
     merge_gate_mm: float = 25.0
     min_hits: int = 2
     max_missed: int = 15  # frames without a view before an object is closed (1 s at 15 fps:

@@ -72,14 +72,14 @@ class SimFeed:
             pts = np.concatenate([np.column_stack([fp, np.full(len(fp), o.base_z)]),
                                   np.column_stack([fp, np.full(len(fp), o.top_z)])])
             uv = self.model.project(pts)
-            m = 3.0
-            inside = bool((uv[:, 0] > m).all() and (uv[:, 0] < self._w - 1 - m).all()
-                          and (uv[:, 1] > m).all() and (uv[:, 1] < self._h - 1 - m).all())
+            edge = float(min(uv[:, 0].min(), self._w - 1 - uv[:, 0].max(),
+                             uv[:, 1].min(), self._h - 1 - uv[:, 1].max()))
+            inside = edge > 0.0
             near = bool((uv[:, 0] > -50).any() and (uv[:, 0] < self._w + 50).any())
             if not near:
                 continue
             out.append(TruthObject(o.oid, o.label, float(x), float(y), inside, float(o.width),
-                                   float(o.length)))
+                                   float(o.length), edge))
         return tuple(out)
 
     def frame(self, t_s: float) -> FeedFrame:
