@@ -209,6 +209,9 @@ class InterceptPolicy(_PolicyBase):
                  max_candidates: int = 16, max_wait_s: float = 0.15, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.max_wait_s = max_wait_s  # plans idling longer yield to any that do not
+        self.round_ratio = 1.15  # length/width below this: round, any closing axis will do
+        self.finger_mm = 8.0  # finger half-thickness plus what a neighbour must leave free
+        self.clear_mm = 4.0  # a finger this far outside a neighbour's outline is clear
         self.max_candidates = max_candidates  # intercepts solved per call at most
         self.horizon_s = horizon_s  # ignore targets that reach the window later than this
         self.iterations = iterations
@@ -219,6 +222,8 @@ class InterceptPolicy(_PolicyBase):
         if not belt.ready or belt.stale(now_ns):
             self._reject("belt_stale")  # no encoder: nowhere to aim
             return None
+        if not isinstance(targets, (list, tuple)):
+            targets = list(targets)  # walked twice (candidates, then their neighbours)
         s_now = belt.position_at(now_ns)
         v = belt.velocity
         up = p.upstream_mm + p.upstream_margin_mm
@@ -255,6 +260,8 @@ class InterceptPolicy(_PolicyBase):
             choice = self._tool(t)
             if choice is None:
                 continue
+            if choice.tool == GRIPPER:
+                choice = self._clear_axis(t, choice, targets)  # type: ignore[arg-type]
             plan = self._intercept(t, choice, now_ns, s_now, v, q, up, down)
             if plan is None:
                 continue
@@ -265,6 +272,52 @@ class InterceptPolicy(_PolicyBase):
             if waiting is None:
                 waiting = plan
         return waiting
+
+    def _clear_axis(self, t: Target, choice: ToolChoice, targets: Iterable[Target]) -> ToolChoice:
+        """A round object (fruit) may be gripped along any axis: when a finger would come down
+        on a touching neighbour, turn the closing axis to where both fingers land clear.  The
+        opening follows the object's measured extent along the new axis (10 % margin)."""
+        w, ln = t.width_mm, t.length_mm
+        if not (w > 0.0 and ln <= self.round_ratio * w):
+            return choice
+        near = [o for o in targets if o is not t and abs(o.bx0 - t.bx0) < 250.0 and abs(o.by - t.by) < 250.0]
+        if not near:
+            return choice
+        tools = self.tools
+        margin = min(max(self.book[t.label].opening_margin if t.label in self.book else tools.max_margin,
+                         0.0), tools.max_margin)
+
+        def extent(a: float) -> float:  # ellipse extent along direction a (rad) in F_B
+            d = a - t.angle_b
+            return math.hypot(w * math.cos(d), ln * math.sin(d))
+
+        def clearance(a: float) -> float:
+            half = min(extent(a) * (1.0 + margin), tools.max_opening_mm) / 2.0 + self.finger_mm
+            best = _INF
+            for o in near:
+                cu, su = math.cos(o.angle_b), math.sin(o.angle_b)
+                for sgn in (-1.0, 1.0):
+                    px = t.bx0 + sgn * half * math.cos(a) - o.bx0
+                    py = t.by + sgn * half * math.sin(a) - o.by
+                    pu, pv = px * cu + py * su, -px * su + py * cu
+                    best = min(best, max(abs(pu) - o.width_mm / 2.0, abs(pv) - o.length_mm / 2.0))
+            return best
+
+        a0 = t.angle_b
+        c0 = clearance(a0)
+        if c0 >= self.clear_mm:
+            return choice
+        best_a, best_c = a0, c0
+        for k in range(1, 12):  # every 15°
+            a = a0 + math.radians(15.0 * k)
+            c = clearance(a)
+            if c > best_c + 1.0:
+                best_a, best_c = a, c
+        if best_a == a0:
+            return choice
+        self._reject("axis_turned")
+        opening = min(extent(best_a) * (1.0 + margin), tools.max_opening_mm)
+        return replace(choice, grasp_axis_deg=math.degrees(self.map.robot_yaw(best_a)), opening_mm=opening)
 
     def pre_position(self, now_ns: int, from_pose: Any, targets: Iterable[Target],
                      belt: BeltTracker, exclude: Iterable[int] = ()

@@ -1,0 +1,44 @@
+"""A round object's closing axis turns away from a touching neighbour."""
+from __future__ import annotations
+
+import math
+
+from cell.track.params import RecipeView, recipe_book
+from cell.track.schedule import InterceptPolicy
+from cell.track.targets import Target, TargetState
+from cell.track.tools import choose_tool
+
+
+def _t(tid, label, bx0, by, w, ln, angle=0.0):
+    return Target(id=tid, label=label, confidence=0.9, bx0=bx0, by=by, angle_b=angle, width_mm=w,
+                  length_mm=ln, t_first_ns=0, t_last_ns=0, s_exposure=0.0, board_x=0.0, board_y=0.0,
+                  state=TargetState.QUEUED)
+
+
+def test_fruit_axis_turns_away_from_a_touching_neighbour(params, bmap):
+    book = recipe_book([RecipeView("fruit", frozenset({"fruit"}), tool="gripper", bin="residual"),
+                        RecipeView("plastic", frozenset({"plastic_bottle"}), tool="gripper", bin="plastic")])
+    pol = InterceptPolicy(params, book, bmap, in_workspace=lambda *a: True)
+    fruit = _t(1, "fruit", 1000.0, 0.0, 70.0, 74.0, angle=0.0)  # closing along belt x
+    # a bottle touching the fruit downstream, lying across the belt: the +x finger lands on it
+    bottle = _t(2, "plastic_bottle", 1000.0 + 37.0 + 33.0, 0.0, 66.0, 200.0, angle=0.0)
+    choice, _ = choose_tool(fruit, book, params, pol.tools, bmap)
+    turned = pol._clear_axis(fruit, choice, [fruit, bottle])
+    assert turned.grasp_axis_deg != choice.grasp_axis_deg
+    # the new axis is roughly across the belt (away from the bottle), the opening follows the
+    # fruit's extent there and keeps the 10 % rule
+    d = (turned.grasp_axis_deg - choice.grasp_axis_deg) % 180.0
+    assert 45.0 <= d <= 135.0
+    assert turned.opening_mm <= 1.1 * 74.0 + 1e-9
+    # alone, it keeps the detected axis
+    assert pol._clear_axis(fruit, choice, [fruit]) == choice
+
+
+def test_elongated_objects_keep_their_axis(params, bmap):
+    book = recipe_book([RecipeView("plastic", frozenset({"plastic_bottle"}), tool="gripper", bin="plastic")])
+    pol = InterceptPolicy(params, book, bmap, in_workspace=lambda *a: True)
+    a = _t(1, "plastic_bottle", 1000.0, 0.0, 65.0, 200.0)
+    b = _t(2, "plastic_bottle", 1000.0 + 66.0, 0.0, 65.0, 200.0)
+    choice, _ = choose_tool(a, book, params, pol.tools, bmap)
+    assert pol._clear_axis(a, choice, [a, b]) == choice
+    assert math.isfinite(choice.opening_mm)
