@@ -51,7 +51,7 @@ class ClassicalConfig:
     split_min_width_px: float = 36.0  # … and object-wide (a bottle's neck is not)
     split_part_solidity: float = 0.93  # parts this convex are separate objects …
     split_colour_min: float = 25.0  # … or parts this different in colour (Lab L1)
-    k: int = 15
+    k: int = 7
     model: str = ""  # learnt feature model (.npz); "" = the shipped one, "none" = no model
     # Learnt classes that are not targets (leaves, scraps, belt stains): never reported.
     ignore: tuple[str, ...] = ("distractor",)
@@ -275,11 +275,9 @@ class ClassicalDetector:
                 continue
             if cfg.split_touching:
                 hull = cv2.contourArea(cv2.convexHull(c))
-                bx, by, bw, bh = cv2.boundingRect(c)
-                on_edge = bx <= 2 or by <= 2 or bx + bw >= W - 3 or by + bh >= H - 3
-                # A cluster cut by the frame edge stays whole: its parts are partial views
-                # (the filter drops it) until it is fully in view.
-                if hull > 0 and a / hull < cfg.split_solidity and not on_edge:
+                # (A cluster cut by the frame edge is split too: the part still at the
+                # edge is a partial view the filter drops; the other is a full object.)
+                if hull > 0 and a / hull < cfg.split_solidity:
                     out += self._split(c, lab=lab)
                     continue
             out.append(c)
