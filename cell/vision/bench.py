@@ -86,19 +86,19 @@ class _Score:
         }
 
 
-def _match(dets: list[tuple[str, float, float]], truth: list[TruthObject], gate: float
-           ) -> list[tuple[int, int, float]]:
+def _match(dets: list[tuple[str, float, float]], truth: list[TruthObject], gate: float,
+           by_size: bool = True) -> list[tuple[int, int, float]]:
     """Greedy nearest pairs (det index, truth index, distance).
 
     A detection is that object when its centre is within ``gate`` mm of the object's, or
-    within a quarter of the object's length + width (the centre lies well inside the
-    object: an IoU-like criterion that does not punish long objects' boxes).
+    within a quarter of the object's length + width (``by_size``: the centre lies well
+    inside the object, an IoU-like criterion that does not punish long objects' boxes).
     """
     pairs = []
     for i, (_, x, y) in enumerate(dets):
         for j, t in enumerate(truth):
             d = math.hypot(x - t.x_mm, y - t.y_mm)
-            if d <= max(gate, 0.25 * (t.length_mm + t.width_mm)):
+            if d <= (max(gate, 0.25 * (t.length_mm + t.width_mm)) if by_size else gate):
                 pairs.append((d, i, j))
     pairs.sort()
     ui: set[int] = set()
@@ -202,7 +202,8 @@ def run_bench(feed: Feed, detector: Detector, seconds: float = 20.0,
     found: set[int] = set()
     for d in emitted:
         truth = truth_at.get(d.t_exposure_ns, ())
-        m = _match([(d.label, d.x_mm, d.y_mm)], list(truth), gate_mm)
+        # What the robot gets must be where the object is: a fixed gate here.
+        m = _match([(d.label, d.x_mm, d.y_mm)], list(truth), gate_mm, by_size=False)
         if not m or truth[m[0][1]].label in DISTRACTORS or truth[m[0][1]].oid in found:
             obj.fp += 1
             continue

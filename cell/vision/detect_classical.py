@@ -188,6 +188,16 @@ class ClassicalDetector:
             cv2.resize(self._bg_small, (w, h), dst=self._bg_full, interpolation=cv2.INTER_LINEAR)
         return self._bg_full
 
+    @staticmethod
+    def _solidity(c: np.ndarray) -> float:
+        hull = cv2.contourArea(cv2.convexHull(c))
+        return cv2.contourArea(c) / hull if hull > 0 else 0.0
+
+    @staticmethod
+    def _touches(c: np.ndarray, W: int, H: int) -> bool:
+        x, y, w, h = cv2.boundingRect(c)
+        return x <= 2 or y <= 2 or x + w >= W - 3 or y + h >= H - 3
+
     def _distinct(self, parts: list[np.ndarray], lab: np.ndarray | None) -> bool:
         """Parts of a cut look like separate objects: different colours, or each convex."""
         sol = []
@@ -275,10 +285,17 @@ class ClassicalDetector:
                 continue
             if cfg.split_touching:
                 hull = cv2.contourArea(cv2.convexHull(c))
-                # (A cluster cut by the frame edge is split too: the part still at the
-                # edge is a partial view the filter drops; the other is a full object.)
                 if hull > 0 and a / hull < cfg.split_solidity:
-                    out += self._split(c, lab=lab)
+                    parts = self._split(c, lab=lab)
+                    bx, by, bw, bh = cv2.boundingRect(c)
+                    if len(parts) > 1 and (bx <= 2 or by <= 2 or bx + bw >= W - 3
+                                           or by + bh >= H - 3):
+                        # A cluster cut by the frame edge: the part at the edge is a partial
+                        # view (the filter drops it); an inner part counts only if it is a
+                        # whole, convex object, not a piece of something half out of view.
+                        parts = [p for p in parts if self._touches(p, W, H)
+                                 or self._solidity(p) >= cfg.split_part_solidity]
+                    out += parts
                     continue
             out.append(c)
         return out
