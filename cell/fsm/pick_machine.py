@@ -222,9 +222,11 @@ class PickMachine:
                 return self._fail(now_ns, PickResult.OUT_OF_WINDOW, "the object left the pick window during the approach")
             x, y = job.track(now_ns + int(job.lead_ms * 1e6))
             cmds = self._move(x, y, job.travel_z, job.yaw_deg, travel)
-            # the fingers must be open to the grasp width before going down: after a failed
-            # grasp they re-open from ~0 mm, and a finger still swinging out lands on the object
-            open_ = job.tool != "gripper" or inp.gripper.position_mm >= job.opening_mm - t.open_tol_mm
+            # the fingers must be at the grasp opening before going down: after a failed grasp
+            # they re-open from ~0 mm, after a wide object they narrow, and a finger still
+            # moving when it reaches the objects lands on one
+            open_ = job.tool != "gripper" or (inp.gripper.position_mm >= job.opening_mm - t.open_tol_mm
+                                              and not inp.gripper.moving)
             if _dist(pos, (x, y, job.travel_z)) < max(t.reach_tol_mm, 8.0) and open_ \
                     and now_ns >= job.descend_at_ns:
                 self._enter("arrived", now_ns)

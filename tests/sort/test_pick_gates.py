@@ -44,7 +44,8 @@ def job(tool="suction", **kw):
     return PickJob(**base)
 
 
-def run(j, vacuum_at_z=None, finger_mm=lambda now: 70.0, until=None, scans=2000):
+def run(j, vacuum_at_z=None, finger_mm=lambda now: 70.0, until=None, scans=2000,
+        fingers_moving=lambda now: False):
     """Scan every 2 ms; the vacuum reads -75 kPa once the valve is on and the flange z is at or
     below ``vacuum_at_z`` (a surface there) and stays sealed until the valve closes, else -2 kPa.  Returns (machine, trace)."""
     m = PickMachine(PickTuning())
@@ -61,7 +62,7 @@ def run(j, vacuum_at_z=None, finger_mm=lambda now: 70.0, until=None, scans=2000)
         sealed = m.valve and (sealed or (vacuum_at_z is not None and z <= vacuum_at_z + 1e-6))
         kpa = -75.0 if sealed else (-2.0 if m.valve else 0.0)
         inp = InputImage(robot=RobotIn(x, y, z, r, now, rb.moving(), True, health=Health.OK),
-                         gripper=GripperIn(position_mm=finger_mm(now), moving=False, t_ns=now, health=Health.OK),
+                         gripper=GripperIn(position_mm=finger_mm(now), moving=fingers_moving(now), t_ns=now, health=Health.OK),
                          vacuum=VacuumIn(m.valve, kpa, now, Health.OK))
         cmds = m.update(inp, now)
         rb.apply(cmds)
@@ -117,3 +118,12 @@ def test_suction_search_waits_for_the_flange_yaw():
     assert m.outcome is not None and m.outcome.result is PickResult.OK
     first_valve = next(r for _, _, _, v, r in trace if v)
     assert abs(first_valve - 45.0) < 0.5
+
+
+def test_fingers_still_narrowing_hold_the_descent():
+    # after a wider object the fingers narrow towards this job's opening: wider than it is
+    # "open enough", but a finger still moving when it reaches the objects lands on one
+    settled = 1000 * MS + 300 * MS
+    m, trace = run(job("gripper", grasp_z=BELT_Z + 10.0), finger_mm=lambda now: 70.0 if now >= settled else 85.0,
+                   fingers_moving=lambda now: now < settled, until=lambda m: m.current is PickState.GRASP)
+    assert min(t for t, st, _, _, _ in trace if st is PickState.DESCEND) >= settled
