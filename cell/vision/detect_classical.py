@@ -51,6 +51,8 @@ class ClassicalConfig:
     split_min_width_px: float = 36.0  # … and object-wide (a bottle's neck is not)
     split_part_solidity: float = 0.93  # parts this convex are separate objects …
     split_colour_min: float = 25.0  # … or parts this different in colour (Lab L1)
+    edge_part_solidity: float = 0.87  # inner part of an edge cluster: a whole object (a bottle
+    # with its neck is ~0.9; pieces of a half-visible cluster are less)
     k: int = 7
     model: str = ""  # learnt feature model (.npz); "" = the shipped one, "none" = no model
     # Learnt classes that are not targets (leaves, scraps, belt stains): never reported.
@@ -294,7 +296,7 @@ class ClassicalDetector:
                         # view (the filter drops it); an inner part counts only if it is a
                         # whole, convex object, not a piece of something half out of view.
                         parts = [p for p in parts if self._touches(p, W, H)
-                                 or self._solidity(p) >= cfg.split_part_solidity]
+                                 or self._solidity(p) >= cfg.edge_part_solidity]
                     out += parts
                     continue
             out.append(c)
