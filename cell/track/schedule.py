@@ -209,6 +209,7 @@ class InterceptPolicy(_PolicyBase):
                  max_candidates: int = 16, max_wait_s: float = 0.15, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.max_wait_s = max_wait_s  # plans idling longer yield to any that do not
+        self.search_s = 0.3  # the suction cup's vacuum-sensing search (pick machine, ~6 %)
         self.round_ratio = 1.15  # length/width below this: round, any closing axis will do
         self.finger_mm = 8.0  # finger half-thickness plus what a neighbour must leave free
         self.clear_mm = 4.0  # a finger this far outside a neighbour's outline is clear
@@ -366,6 +367,10 @@ class InterceptPolicy(_PolicyBase):
             wait = t_enter - tau
             tau = t_enter
         dwell = choice.dwell_s
+        if choice.tool != GRIPPER:
+            # the cup searches down for the surface, then waits for the vacuum up to its
+            # timeout: all of that on the moving object, which must stay reachable
+            dwell = self.search_s + max(choice.dwell_s, choice.suction_timeout_s)
         t0 = tau
         # the whole grasp must end inside the window; then it must be reachable throughout.
         # Not reachable yet (edge of the workspace): meet it further downstream, in at most
