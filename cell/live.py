@@ -74,6 +74,36 @@ def default_onnx_model() -> str:
     return str(ir.files("cell.vision") / "models" / "sim-yolo.onnx")
 
 
+class BeltSpeedMeter:
+    """Belt speed from the encoder (calibrated Ke) for the vision filter's motion parallax.
+
+    The data-sheet speed is off by the drive's error, which biases every height estimate;
+    returns a new speed about every 100 ms when it has changed, else None.
+    """
+
+    def __init__(self, ke_mm_per_count: float, window_ns: int = 500_000_000):
+        self.ke = ke_mm_per_count
+        self.window_ns = window_ns
+        self._samples: list[tuple[int, float]] = []
+        self.speed_mm_s = float("nan")
+
+    def update(self, count: float, t_ns: int) -> float | None:
+        s = self._samples
+        if not t_ns or (s and t_ns - s[-1][0] < 100_000_000):
+            return None
+        s.append((t_ns, count))
+        while len(s) > 2 and t_ns - s[1][0] >= self.window_ns:
+            s.pop(0)
+        t0, c0 = s[0]
+        if t_ns - t0 < self.window_ns // 2:
+            return None
+        v = (count - c0) * self.ke / ((t_ns - t0) * 1e-9)
+        if v > 1.0 and not abs(v - self.speed_mm_s) < 0.05:
+            self.speed_mm_s = v
+            return v
+        return None
+
+
 def bus_specs(cfg: Config, tcp_override: tuple[str, int] | None = None) -> dict[str, BusSpec]:
     out = {}
     for name, b in cfg.buses.items():
@@ -108,7 +138,7 @@ def device_specs(cfg: Config, buses: dict[str, BusSpec]) -> list[DeviceSpec]:
 
 class DriverPlant:
     def __init__(self, cfg: Config, *, modbus_tcp: tuple[str, int] | None = None,
-                 robot_addr: tuple[str, int] | None = None, vision: Any = None):
+                 robot_addr: tuple[str, int] | None = None, vision: Any = None, ke_mm_per_count: float = 0.0):
         self.cfg = cfg
         buses, devices = build_modbus_devices(device_specs(cfg, bus_specs(cfg, modbus_tcp)))
         self.modbus = ModbusIO(buses, devices)
@@ -118,6 +148,7 @@ class DriverPlant:
                                  timeout_s=rdev.timeout_ms / 1e3, stale_s=rdev.stale_ms / 1e3,
                                  limits=limits_from(cfg.robot))
         self.vision = vision  # a VisionSupervisor (snapshot() / drain()), or None
+        self.belt_speed = BeltSpeedMeter(ke_mm_per_count or 1.0 / cfg.belt.counts_per_mm)
         self._halt_seq = 10 ** 9  # HALTs sent from outside the scan use their own sequence numbers
         self.modbus.start()
         self.robot.start()
@@ -129,7 +160,12 @@ class DriverPlant:
         d = self.modbus.devices
         vis = self.vision.snapshot() if self.vision is not None else VisionIn(True, 0, 0, 0, now, Health.OK)
         dets = self.vision.drain() if self.vision is not None else ()
-        return InputImage(encoder=d["encoder"].snapshot(now), conveyor=d["conveyor"].snapshot(now),
+        enc = d["encoder"].snapshot(now)
+        if self.vision is not None and enc.health is Health.OK:
+            v = self.belt_speed.update(enc.count, enc.t_ns)
+            if v is not None:
+                self.vision.set_belt_speed(v)
+        return InputImage(encoder=enc, conveyor=d["conveyor"].snapshot(now),
                           gripper=d["gripper"].snapshot(now), vacuum=d["vacuum"].snapshot(now),
                           robot=self.robot.snapshot(), safety=SafetyIn(False, True, now, Health.OK),
                           vision=vis, detections=dets)
@@ -185,7 +221,8 @@ def build_hardware(cfg: Config, args: argparse.Namespace, record: Path | None): 
     calib = load_calibration_or_none(cfg)
     cam = next((d for d in cfg.devices.values() if d.kind == "camera"), None)
     vision = build_vision(cfg, calib, cam.source) if calib is not None and cam is not None else None
-    return _runtime(cfg, DriverPlant(cfg, vision=vision), record)
+    ke = calib.result.Ke if calib is not None else 0.0
+    return _runtime(cfg, DriverPlant(cfg, vision=vision, ke_mm_per_count=ke), record)
 
 
 def build_live(cfg: Config, args: argparse.Namespace, record: Path | None):  # noqa: ANN201
@@ -196,5 +233,5 @@ def build_live(cfg: Config, args: argparse.Namespace, record: Path | None):  # n
     calib = load_calibration_or_none(cfg)
     vision = build_vision(cfg, calib, f"net:{s.host}:{s.frame_port}") if calib is not None else None
     plant = DriverPlant(cfg, modbus_tcp=(s.host, s.modbus_port), robot_addr=(s.host, s.robot_port),
-                        vision=vision)
+                        vision=vision, ke_mm_per_count=calib.result.Ke if calib is not None else 0.0)
     return _runtime(cfg, plant, record)
