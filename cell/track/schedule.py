@@ -83,6 +83,9 @@ class PickPlan:
     stream: bool  # re-send GRASP targets every scan
     halt_after_close: bool  # baseline: HALT the trace move after the close time
     reasons: tuple[str, ...] = ()
+    # the tool must be on the object by this time for the whole grasp to stay reachable
+    # (the workspace edge may come before the downstream line); 0 = no limit known
+    t_last_start_ns: int = 0
 
 
 def _xyzr(robot: Any) -> tuple[float, float, float, float]:
@@ -393,8 +396,20 @@ class InterceptPolicy(_PolicyBase):
             tau += step
             wait += step
         reasons = ("wait",) if wait > 0.0 else ()
-        return self._build(t, choice, now_ns, s_now, v, tau, desc_s, r, (ox, oy, oz),
+        plan = self._build(t, choice, now_ns, s_now, v, tau, desc_s, r, (ox, oy, oz),
                            stream=True, halt=False, wait_s=max(wait, 0.0), reasons=reasons)
+        if v > 1e-6:
+            # how late the grasp may still start: walk on until the flange at the end of the
+            # grasp leaves the workspace (a late robot must give up, not command the move)
+            te = tau
+            while te < tau + 3.0:
+                nxt = te + 0.05
+                xe, ye, ze = m.robot(bxn + v * (nxt + dwell), by)
+                if bxn + v * (nxt + dwell) > down or not ws(xe - ox, ye - oy, ze + h - oz):
+                    break
+                te = nxt
+            plan = replace(plan, t_last_start_ns=now_ns + int(te * 1e9))
+        return plan
 
     def move_for(self, plan: PickPlan, stage: Stage, now_ns: int, belt: BeltTracker | None,
                  robot: Any = None) -> MoveSpec | None:
@@ -603,6 +618,8 @@ def pick_job_kwargs(plan: PickPlan, belt: BeltTracker | None,
         release_ms=c.release_s * 1e3, speed_scale=c.speed_scale,
         lead_ms=plan.lead_ns / 1e6, bin_name=c.bin,
     )
+    if plan.t_last_start_ns:
+        kw["window_end_ns"] = min(kw["window_end_ns"], plan.t_last_start_ns)
     if plan.stream and plan.t_window_ns > plan.t_plan_ns:
         # pre-positioned ahead of the object: wait above the entry point, descend in time
         kw["track_from_ns"] = plan.t_window_ns
