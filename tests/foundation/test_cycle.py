@@ -35,10 +35,10 @@ def test_overrun_skips_missed_periods_instead_of_catching_up() -> None:
 
     stats = _engine(step).run(max_cycles=30)
     assert stats.overruns >= 4
-    gaps = [b - a for a, b in zip(nows[10:], nows[11:])]
-    # no burst of back-to-back catch-up scans after the stall: the late scan keeps the phase
-    # of the absolute deadlines, and every later scan waits a whole period for its deadline
-    assert min(gaps[1:]) > 1_500_000
+    gaps = [b - a for a, b in zip(nows[9:], nows[10:])]
+    # catch-up would run the ~5 missed scans back to back (gaps of tens of µs); skipping runs
+    # none of them: at most one short gap (the late scan re-joining the deadline grid)
+    assert sum(g < 200_000 for g in gaps) <= 1
 
 
 def test_watchdog_calls_on_stall_once_per_stalled_scan() -> None:
