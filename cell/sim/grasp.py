@@ -218,7 +218,7 @@ class ToolPhysics:
                 # a close judged while the fingertips were above everything is judged again
                 # until they come down over an object (a narrowing started high up and still
                 # running when the fingers reach the object must not pass through it)
-                self._begin_close(world, t_ns, g, cmd)
+                self._begin_close(world, t_ns, g, cmd, rejudge=self._closing_from is not None)
             if not closing:
                 self._closing_from = None
                 self._close_target = None
@@ -244,7 +244,7 @@ class ToolPhysics:
         # --- suction -------------------------------------------------------------------
         self._step_cup(world, t_ns, dt, world.to_world_tool(self.cup_point(tcp)), cmd)
 
-    def _begin_close(self, world: "World", t_ns: int, g, cmd: ToolCommand) -> None:
+    def _begin_close(self, world: "World", t_ns: int, g, cmd: ToolCommand, rejudge: bool = False) -> None:
         sp = self.spec
         self._closing_from = self.opening
         self._close_target = None
@@ -256,11 +256,14 @@ class ToolPhysics:
         depth = obj.top_z - gz
         if depth <= 0:
             return  # fingertips above everything: closing on air, no attempt on anything
-        self._close_above = False
         ca, sa = _rot2(ga)
         e_a = ex * ca + ey * sa  # object centre from the fingertip centre, along the closing axis
         e_c = -ex * sa + ey * ca  # and across it
         w = obj.width_at(ga)
+        straddling = self.opening / 2 - sp.clearance_mm >= abs(e_a) + w / 2
+        if rejudge and straddling and depth < min(sp.grip_depth_mm, 0.4 * obj.height):
+            return  # the fingertips just passed the top, still straddling: judged further down
+        self._close_above = False
         att = Attempt(oid=obj.oid, tool="gripper", t_start_ns=t_ns, err_along_mm=e_a, err_across_mm=e_c,
                       err_yaw_deg=_yaw_err(obj.yaw, ga + 90.0, obj), depth_mm=depth,
                       force_n=cmd.gripper_force_n)
