@@ -8,7 +8,6 @@ feed:
   kind: continuous
   rate_per_s: 2.0
   duration_s: 0            # forever
-  lane_margin_mm: 110     # objects land where the 800x600 camera sees them whole (it covers 533 of the 600 mm)
   touching: 0.15
   overlapping: 0.05
 distractors_per_m: 1
