@@ -106,7 +106,11 @@ def _stage_recipes(rt: CellRuntime, recipes: tuple) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    rec = read_recording(args.file)
+    try:
+        rec = read_recording(args.file)
+    except (OSError, ValueError) as exc:
+        print(f"cannot replay {args.file}: {exc}", file=sys.stderr)
+        return 1
     cfg: Config = rec.header["config"]
     ctl = build_controller(cfg, rec.header.get("calibration"), bool(rec.header.get("synthetic")))
     res = replay(rec, ctl.step)

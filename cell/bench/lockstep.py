@@ -18,7 +18,7 @@ from cell.control import Controller
 from cell.image import (Command, CommandKind, Detection, Health, InputImage, OutputImage, RobotIn, RobotOp,
                         SafetyIn, VisionIn)
 from cell.kin.fromconfig import workspace_from
-from cell.live import make_detector_by_name, vision_parts
+from cell.live import BeltSpeedMeter, make_detector_by_name, vision_parts
 from cell.sim.lockstep_world import LockstepPlant
 from cell.sim.scenario import Scenario
 from cell.track.planner import TrackingPlanner
@@ -86,23 +86,13 @@ class InlineVision:
         # the belt speed the filter's motion parallax divides by: measured from the encoder
         # (calibrated Ke), as the cell does live through VisionSupervisor.set_belt_speed — the
         # data-sheet speed is off by the drive's error, which biases every height estimate
-        self.ke = float(calibration.result.Ke)
-        self._enc: list[tuple[int, float]] = []
-        self.speed_mm_s = float("nan")
+        self.belt_speed = BeltSpeedMeter(float(calibration.result.Ke))
 
-    def note_encoder(self, count: float, t_ns: int, window_ns: int = 500 * MS) -> None:
-        """Feed an encoder sample; updates the filter's belt speed about every 100 ms."""
-        if not t_ns or (self._enc and t_ns - self._enc[-1][0] < 100 * MS):
-            return
-        self._enc.append((t_ns, count))
-        while len(self._enc) > 2 and t_ns - self._enc[1][0] >= window_ns:
-            self._enc.pop(0)
-        t0, c0 = self._enc[0]
-        if t_ns - t0 >= window_ns // 2:
-            v = (count - c0) * self.ke / ((t_ns - t0) * 1e-9)
-            if v > 1.0 and not abs(v - self.speed_mm_s) < 0.05:
-                self.speed_mm_s = v
-                self.filter.set_speed(v)
+    def note_encoder(self, count: float, t_ns: int) -> None:
+        """Feed an encoder sample; the filter gets the measured belt speed when it changes."""
+        v = self.belt_speed.update(count, t_ns)
+        if v is not None:
+            self.filter.set_speed(v)
 
     def feed(self, frames: list, now: int) -> None:
         for fr in frames:

@@ -1,7 +1,6 @@
 """Record → replay gives identical outputs; an altered input is reported at the first differing scan."""
 from __future__ import annotations
 
-import pickle
 from dataclasses import replace
 from pathlib import Path
 
@@ -82,3 +81,15 @@ def test_replay_command(cfg, tmp_path: Path, capsys) -> None:  # noqa: ANN001
                      + b"".join(_frame((x.now_ns, x.input, x.output)) for x in rec.records))
     assert main(["replay", str(path)]) == 1
     assert "differs at scan 50" in capsys.readouterr().out
+
+
+def test_replay_of_a_file_that_is_not_a_recording_is_a_named_error(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    from cell.cli import main
+
+    bad = tmp_path / "notes.txt"
+    bad.write_text("hello")
+    assert main(["replay", str(bad)]) == 1
+    err = capsys.readouterr().err
+    assert "notes.txt" in err and "not a cell recording" in err
+    assert main(["replay", str(tmp_path / "missing.rec")]) == 1
+    assert "missing.rec" in capsys.readouterr().err
