@@ -12,21 +12,19 @@ import json
 import math
 import os
 import platform
-from pathlib import Path
 from typing import Any
 
 from cell.config import Config, load_config
 
-SCENARIO_DIR = Path(__file__).resolve().parents[1] / "sim" / "scenarios"
-
-
 def load_scenario(name: str) -> Any:
-    from cell.sim.scenario import load
+    """A packaged scenario by name or a scenario file; an unknown name is a named error."""
+    from cell.confdsl import ConfigError, Problem
+    from cell.sim.scenario import by_name
 
-    path = Path(name)
-    if not path.suffix:
-        path = SCENARIO_DIR / f"{name}.yaml"
-    return load(path)
+    try:
+        return by_name(name)
+    except FileNotFoundError as exc:
+        raise ConfigError([Problem(name, 1, 1, "--scenario", str(exc))]) from None
 
 
 def _grasped(phases: Any) -> bool:

@@ -254,6 +254,8 @@ def load(path: Path | str, problems: Problems | None = None) -> Scenario:
     problems = problems or Problems()
     path = Path(path)
     top = open_file(path, problems)
+    if not top.valid and own:
+        problems.raise_if_any()  # unreadable or not YAML: nothing else to say about it
     name = top.getstr("name", path.stem)
     seed = top.getint("seed", 1, minval=0)
     speed = top.getfloat("belt_speed_mm_s", 104.0, above=0, maxval=600, unit="mm/s")
