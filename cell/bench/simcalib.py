@@ -31,8 +31,12 @@ UPSTREAM_X_W = 790.0  # the lines marked on the belt frame (world x), see cell/s
 DOWNSTREAM_X_W = 1540.0
 
 # board origin (first inner corner) positions and yaws for step 1, spread over the field of view
-_POSES = [(-280, -70, 3), (-90, -75, -4), (95, -70, 5), (-285, 80, -6), (-95, 85, 2), (100, 80, -3),
-          (-280, 200, 4), (-90, 205, -2), (100, 195, 6), (-170, 40, 28), (-30, 60, -25), (-100, 70, 0)]
+# (533 mm along the belt, 711 mm across with the camera turned on its mount; the board reaches
+# +190 mm along x and -130 mm along y from its origin); two tilted in yaw; the last pose, square
+# to the belt, stays for the encoder reading E0
+_POSES = [(-215, -190, 3), (-90, -200, -4), (35, -185, 5), (-215, 65, -6), (30, 70, -3),
+          (-215, 300, 4), (-90, 305, -2), (30, 295, 6), (-150, -40, 25), (-40, 180, -25), (-30, -60, 2),
+          (-100, 70, 0)]
 
 
 @dataclass
@@ -44,12 +48,13 @@ class SimCalibration:
 
 
 def _frame(sim: LockstepPlant, t: int) -> tuple[np.ndarray, int]:
-    """Wait for the next delivered frame (the belt is still)."""
+    """Wait for the first frame exposed after ``t`` (the board was laid at ``t``; the belt is still)."""
     step = 20 * MS
+    placed = t
     for _ in range(200):
         t += step
         sim.advance(t)
-        frames = sim.world.poll_frames()
+        frames = [f for f in sim.world.poll_frames() if f.t_exposure_ns > placed]
         if frames:
             return frames[-1].image, t
     raise RuntimeError("the simulated camera delivered no frame")

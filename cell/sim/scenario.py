@@ -101,6 +101,9 @@ class CameraSpec:
     jitter_ms: float = 5.0
     noise_sigma: float = 2.0  # grey levels
     texture_mm_per_px: float = 0.5
+    # rotation of the camera about its optical axis on its mount: 0 = image u downstream,
+    # 90 = u across the belt (the long side of the image spans the belt's width)
+    mount_deg: float = 0.0
 
     @property
     def K(self) -> np.ndarray:
@@ -181,7 +184,7 @@ def build_geometry(camera: CameraSpec, p: Perturbation, belt_width_mm: float = 6
     R_wr = R_rs @ R_tilt @ R_sw
     T_wr = homogeneous(R_wr, t_rs)
     # camera: nominal pose in S, perturbed in its own frame, expressed in W
-    R_cs_nom = np.diag([1.0, -1.0, -1.0])
+    R_cs_nom = rot_z(camera.mount_deg) @ np.diag([1.0, -1.0, -1.0])
     c_s = np.array([0.0, 0.0, 800.0]) + np.array(p.cam_position_mm)
     rx, ry, rz = p.cam_rotation_deg
     R_cs = rot_x(rx) @ rot_y(ry) @ rot_z(rz) @ R_cs_nom
@@ -207,7 +210,7 @@ class Feed:
     duration_s: float = 0.0  # continuous: 0 = forever
     touching: float = 0.10  # probability an object is placed touching a neighbour
     overlapping: float = 0.03  # probability it is placed partly on top of one
-    lane_margin_mm: float = 40.0  # keep centres this far from the belt edges
+    lane_margin_mm: float = 10.0  # keep each object's footprint this far inside the belt edges
 
 
 @dataclass(frozen=True)
@@ -273,7 +276,7 @@ def load(path: Path | str, problems: Problems | None = None) -> Scenario:
         duration_s=fs.getfloat("duration_s", 0.0, minval=0, unit="s"),
         touching=fs.getfloat("touching", 0.10, minval=0, maxval=1),
         overlapping=fs.getfloat("overlapping", 0.03, minval=0, maxval=1),
-        lane_margin_mm=fs.getfloat("lane_margin_mm", 40.0, minval=0, maxval=width / 2, unit="mm"),
+        lane_margin_mm=fs.getfloat("lane_margin_mm", 10.0, minval=0, maxval=width / 2, unit="mm"),
     )
     fs.finish()
 
@@ -309,6 +312,7 @@ def load(path: Path | str, problems: Problems | None = None) -> Scenario:
         jitter_ms=cs.getfloat("jitter_ms", 5.0, minval=0, maxval=500, unit="ms"),
         noise_sigma=cs.getfloat("noise_sigma", 2.0, minval=0, maxval=50, unit="grey levels"),
         texture_mm_per_px=cs.getfloat("texture_mm_per_px", 0.5, minval=0.1, maxval=2, unit="mm/px"),
+        mount_deg=cs.getfloat("mount_deg", 0.0, minval=-180, maxval=180, unit="deg"),
     )
     cs.finish()
 

@@ -214,7 +214,10 @@ class World:
         """Scatter ``obj`` in belt coordinates [x_lo, x_hi] x belt width; touch/overlap sometimes."""
         f = self.scenario.feed
         rng = self.rng_feed
-        half = self.scenario.belt_width_mm / 2 - f.lane_margin_mm
+        # the whole footprint lies on the belt (side guides keep objects off its edges)
+        c, s = abs(math.cos(math.radians(obj.yaw))), abs(math.sin(math.radians(obj.yaw)))
+        across = 0.5 * (obj.length * s + obj.width * c)
+        half = max(0.0, self.scenario.belt_width_mm / 2 - f.lane_margin_mm - across)
         r_new = 0.25 * (obj.length + obj.width)
         u = rng.random()
         near = [o for o in placed[-6:] if not o.distractor]

@@ -14,6 +14,7 @@ distractors_per_m: 1
 clutter: 0.2
 camera:
   resolution: [800, 600]
+  mount_deg: 90            # turned on its mount: the 800 px side spans the belt (711 mm > 600 mm wide)
   fps: 15
   focal_px: 900
   exposure_ms: 2

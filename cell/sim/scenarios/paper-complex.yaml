@@ -10,7 +10,6 @@ feed:
   per_round: 10
   round_length_mm: 2000    # one round is scattered over this much belt
   round_gap_mm: 1400       # 3.4 m per round at 104 mm/s: ~1100 objects/h presented (paper: 979 sorted/h at 90 %)
-  lane_margin_mm: 110     # objects land where the 800x600 camera sees them whole (it covers 533 of the 600 mm)
   touching: 0.20
   overlapping: 0.05
 mix:                       # percent; paper 7 / plastic 53 / metal 13 / fruit 13 / other 15
@@ -25,6 +24,7 @@ distractors_per_m: 6          # leaves and scraps per metre of belt
 clutter: 0.7
 camera:
   resolution: [800, 600]
+  mount_deg: 90            # turned on its mount: the 800 px side spans the belt (711 mm > 600 mm wide)
   fps: 15
   focal_px: 900            # nominal; the truth below differs
   exposure_ms: 3
