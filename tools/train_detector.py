@@ -50,23 +50,54 @@ def collect_classical(source: str, scenario: str, seed: int, seconds: float, ste
         if i % step or i < 5:
             continue
         h, w = fr.image.shape[:2]
+        # Label by the object's outline as the camera sees it (base to top): a tall object's
+        # blob is pushed away from the nadir (parallax), so its belt-plane centre can be
+        # 30 mm from the truth's footprint centre at the frame edge.
+        boxes = [(t, outline_box(feed, t)) if hasattr(feed, "world") else (t, None)
+                 for t in fr.truth]
         for c, f in blobs:
             x0, y0, bw, bh = cv2.boundingRect(c)
             if x0 <= 2 or y0 <= 2 or x0 + bw >= w - 3 or y0 + bh >= h - 3:
                 continue  # partial views: the detector's filter never sees them either
-            (cx, cy), _, _ = cv2.minAreaRect(c)
-            px, py = feed.pixel_to_plane(cx, cy)
-            best = min(((math.hypot(px - t.x_mm, py - t.y_mm), t) for t in fr.truth),
-                       default=(math.inf, None), key=lambda p: p[0])
-            if best[1] is None or best[0] > gate_mm:
-                lab = BACKGROUND  # a stain or a blob that is no object
-            elif best[1].label in DISTRACTORS:
-                lab = BACKGROUND
-            else:
-                lab = best[1].label
+            lab = _label_blob(feed, fr, (x0, y0, x0 + bw, y0 + bh), c, boxes, gate_mm)
+            if lab is None:
+                continue  # ambiguous (a merged pile, a half-covered object): not taught
             X.append(f)
             Y.append(lab)
     return X, Y
+
+
+def _iou(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+    iw = min(a[2], b[2]) - max(a[0], b[0])
+    ih = min(a[3], b[3]) - max(a[1], b[1])
+    if iw <= 0 or ih <= 0:
+        return 0.0
+    inter = iw * ih
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+
+def _label_blob(feed, fr, box, contour, boxes, gate_mm: float) -> str | None:
+    """The label a blob should get: the object whose seen outline it is, background, or
+    None when it is neither clearly one object nor clearly no object."""
+    import cv2
+
+    if all(b is None for _, b in boxes):  # a feed without object outlines: by distance
+        (cx, cy), _, _ = cv2.minAreaRect(contour)
+        px, py = feed.pixel_to_plane(cx, cy)
+        best = min(((math.hypot(px - t.x_mm, py - t.y_mm), t) for t in fr.truth),
+                   default=(math.inf, None), key=lambda p: p[0])
+        if best[1] is None or best[0] > gate_mm or best[1].label in DISTRACTORS:
+            return BACKGROUND
+        return best[1].label
+    scored = sorted(((_iou(box, b), t) for t, b in boxes if b is not None),
+                    key=lambda p: -p[0])
+    targets = [(i, t) for i, t in scored if t.label not in DISTRACTORS]
+    if scored and scored[0][0] >= 0.5:
+        t = scored[0][1]
+        return BACKGROUND if t.label in DISTRACTORS else t.label
+    if not targets or targets[0][0] < 0.1:
+        return BACKGROUND  # overlaps no target: a stain, a leaf, a scrap
+    return None
 
 
 def train_classical(args: argparse.Namespace) -> int:

@@ -43,6 +43,9 @@ class ClassicalConfig:
     bg_window: int = 25  # samples in the temporal median
     bg_every: int = 8  # frames between samples (25 × 8 frames ≈ 13 s of belt at 15 fps)
     bg_min_samples: int = 5
+    bg_envelope: int = 1  # low-res cells of neighbourhood whose colour range counts as belt
+    # (a sharp static edge — rail against belt — is blurred in the low-res model; without
+    # the range, its every pixel differs from the model and joins touching objects' blobs)
     split_touching: bool = True
     split_solidity: float = 0.94  # below this a blob is tried as several objects
     split_depth_px: float = 8.0  # concavity depth that may be a contact between objects
@@ -73,6 +76,8 @@ class ClassicalDetector:
         self._ring_n = self._ring_i = self._frame_i = 0
         self._bg_small: np.ndarray | None = None
         self._bg_full: np.ndarray | None = None
+        self._bg_lo: np.ndarray | None = None  # full-size colour range of the belt per pixel
+        self._bg_hi: np.ndarray | None = None
         self._frame_up = -1
         self._k_open = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(cfg.open_px),) * 2)
         self._k_close = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(cfg.close_px),) * 2)
@@ -138,7 +143,12 @@ class ClassicalDetector:
         if lab is None:
             lab = self._lab(frame_bgr)
         bg = self._background(lab)
-        d = cv2.transform(cv2.absdiff(lab, bg), self._w.reshape(1, 3))
+        if self._bg_lo is not None and self._bg_hi is not None:
+            # distance to the belt's local colour range (saturating uint8 arithmetic)
+            diff = cv2.add(cv2.subtract(lab, self._bg_hi), cv2.subtract(self._bg_lo, lab))
+        else:
+            diff = cv2.absdiff(lab, bg)
+        d = cv2.transform(diff, self._w.reshape(1, 3))
         mask = cv2.threshold(d, cfg.threshold, 255, cv2.THRESH_BINARY)[1]
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._k_open)
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, self._k_close)
@@ -172,6 +182,7 @@ class ClassicalDetector:
             out = np.empty_like(lab)
             out[:] = np.round(c).astype(np.uint8)
             self._bg_full = out
+            self._bg_lo = self._bg_hi = None
             return out
         if self._bg_small is None:
             self._bg_small = np.median(self._ring[: self._ring_n], axis=0).astype(np.uint8)
@@ -183,11 +194,20 @@ class ClassicalDetector:
             self._bg_small[r0:r1] = np.median(self._ring[: self._ring_n, r0:r1], axis=0)
         if self._bg_full is None or self._bg_full.shape != lab.shape or self._ring_n == cfg.bg_min_samples:
             self._bg_full = np.empty_like(lab)
+            self._bg_lo = self._bg_hi = None
             self._frame_up = -1
         # The background changes slowly: bring it to full size once per sampling period.
         if self._frame_i // cfg.bg_every != self._frame_up:
             self._frame_up = self._frame_i // cfg.bg_every
             cv2.resize(self._bg_small, (w, h), dst=self._bg_full, interpolation=cv2.INTER_LINEAR)
+            if cfg.bg_envelope > 0:
+                k = np.ones((2 * cfg.bg_envelope + 1,) * 2, np.uint8)
+                if self._bg_lo is None or self._bg_hi is None:
+                    self._bg_lo, self._bg_hi = np.empty_like(lab), np.empty_like(lab)
+                cv2.resize(cv2.erode(self._bg_small, k), (w, h), dst=self._bg_lo,
+                           interpolation=cv2.INTER_LINEAR)
+                cv2.resize(cv2.dilate(self._bg_small, k), (w, h), dst=self._bg_hi,
+                           interpolation=cv2.INTER_LINEAR)
         return self._bg_full
 
     @staticmethod
