@@ -91,6 +91,9 @@ class PickJob:
     # ``tick(now)`` gates every transition (the reference polled every 30 ms).
     script: Callable[[str, int, object], object] | None = None
     tick: Callable[[int], bool] | None = None
+    # the driver's workspace rule (x, y, z, r) -> allowed: a tracked target that drifts out of
+    # it ends the pick as ``unreachable`` instead of sending a move the driver would refuse
+    reachable: Callable[[float, float, float, float], bool] | None = None
 
 
 @dataclass(frozen=True)
@@ -213,6 +216,24 @@ class PickMachine:
             return self._fail(now_ns, PickResult.UNREACHABLE, "the robot driver refused a move outside the workspace")
         if now_ns - self.entered_ns > t.state_timeout_ms * 1e6 and st is not PickState.RETREAT:
             return self._fail(now_ns, PickResult.TIMEOUT, f"{st.value} took longer than {t.state_timeout_ms:g} ms")
+        self._blocked = ""
+        cmds = self._advance(st, inp, now_ns)
+        if self._blocked:
+            if st is PickState.RETREAT:  # stay where it is; the next approach moves it
+                assert self.failure is not None
+                self._enter("retreated", now_ns)
+                self._finish(now_ns, *self.failure)
+                return cmds
+            if self.current is st:  # (a transition this scan already sent the robot on)
+                return self._fail(now_ns, PickResult.UNREACHABLE,
+                                  f"{st.value}: the next move {self._blocked} is outside the workspace")
+        return cmds
+
+    def _advance(self, st: PickState, inp: InputImage, now_ns: int) -> tuple[RobotCommand, ...]:
+        job = self.job
+        assert job is not None
+        t = self.tuning
+        rb = inp.robot
         pos = (rb.x, rb.y, rb.z)
         travel = t.travel_speed_pct * job.speed_scale
         if job.script is not None and st in _SCRIPTED:
@@ -348,6 +369,9 @@ class PickMachine:
         self._sent_stage = stage
         if spec is None:
             return ()
+        if job.reachable is not None and not job.reachable(spec.x, spec.y, spec.z, spec.r):
+            self._blocked = f"({spec.x:.1f}, {spec.y:.1f}, {spec.z:.1f}, r {spec.r:.1f})"
+            return ()
         self._last_move = (spec.x, spec.y, spec.z, spec.r)
         self._seq += 1
         halt = getattr(spec, "halt_after_s", None)
@@ -397,6 +421,7 @@ class PickMachine:
 
     # -- internals -----------------------------------------------------------------------
     _refused_before: int | None = None
+    _blocked: str = ""  # set by _move when a move was held back (outside the workspace)
 
     def note_refusals(self, refused: int) -> None:
         """The driver's cumulative refusal count when the pick starts (to see new ones)."""
@@ -419,6 +444,10 @@ class PickMachine:
     def _move(self, x: float, y: float, z: float, r: float, speed: float) -> tuple[RobotCommand, ...]:
         target = (round(x, 2), round(y, 2), round(z, 2), round(r, 2))
         if target == self._last_move:
+            return ()
+        job = self.job
+        if job is not None and job.reachable is not None and not job.reachable(*target):
+            self._blocked = f"({target[0]:.1f}, {target[1]:.1f}, {target[2]:.1f}, r {target[3]:.1f})"
             return ()
         self._last_move = target
         self._seq += 1

@@ -110,7 +110,7 @@ class TrackingPlanner:
             kw.update(script=lambda stage, now, robot: policy.move_for(plan, Stage(stage), now, belt, robot),
                       tick=policy.tick_ok)
         bin_xyz, bin_yaw = self._over_bin(plan, tuple(bin_.at))
-        return PickJob(bin_xyz=bin_xyz, bin_yaw_deg=bin_yaw, **kw)
+        return PickJob(bin_xyz=bin_xyz, bin_yaw_deg=bin_yaw, reachable=trk.policy.in_workspace, **kw)
 
     def _over_bin(self, plan: Any, at: tuple[float, float, float]
                   ) -> tuple[tuple[float, float, float], float | None]:

@@ -24,7 +24,7 @@ def job(tool: str = "gripper", t0: int = 0, window_s: float = 5.0, **kw) -> Pick
     return PickJob(**base)
 
 
-def run(cfg, jobs, *, steps=2000, hook=None, width=60.0, vacuum_goal=-70.0):  # noqa: ANN001
+def run(cfg, jobs, *, steps=2000, hook=None, width=60.0, vacuum_goal=-70.0, sent=None):  # noqa: ANN001
     """Run the controller in run state for `steps` scans of 2 ms; returns (controller, planner, visited states)."""
     ctl, planner = make(cfg)
     planner.jobs = list(jobs)
@@ -44,6 +44,8 @@ def run(cfg, jobs, *, steps=2000, hook=None, width=60.0, vacuum_goal=-70.0):  # 
             inp = hook(i, now, inp, ctl)
         out = ctl.step(inp, now)
         io.write(out)
+        if sent is not None:
+            sent.extend(out.robot)
         if not visited or visited[-1] != ctl.pick.state:
             visited.append(ctl.pick.state)
         now += 2 * MS
@@ -119,6 +121,20 @@ def test_unreachable_when_the_driver_refuses(cfg) -> None:
         return inp
     _, planner, _ = run(cfg, [job()], hook=hook)
     assert planner.outcomes[0].result is PickResult.UNREACHABLE
+
+
+def test_a_target_leaving_the_workspace_ends_the_pick_without_sending_the_move(cfg) -> None:
+    from cell.image import RobotOp
+
+    def inside(x: float, y: float, z: float, r: float) -> bool:
+        return x < -40.0  # the object (x = -100 + 100 mm/s · t) leaves this "workspace" at 0.6 s
+
+    sent: list = []
+    _, planner, _ = run(cfg, [job(reachable=inside, close_ms=2000.0)], sent=sent)
+    o = planner.outcomes[0]
+    assert o.result is PickResult.UNREACHABLE and "outside the workspace" in o.reason
+    moves = [c for c in sent if c.op is RobotOp.MOVE]
+    assert moves and all(inside(c.x, c.y, c.z, c.r) for c in moves)
 
 
 def test_state_deadline(cfg) -> None:
