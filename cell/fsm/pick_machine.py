@@ -104,7 +104,10 @@ class PickTuning:
     grasp_tol_mm: float = 2.0
     state_timeout_ms: float = 4000.0
     empty_below_mm: float = 8.0  # finger opening below this = nothing between the fingers
-    lift_check_ms: float = 60.0  # wait this long at travel height before judging "still held"
+    lift_check_ms: float = 60.0  # the lift runs this long before "still held" is judged
+    # the bin move starts (blending into the lift) once the tool is this close below travel
+    # height: the object has cleared its neighbours, and the path to the bins only climbs
+    lift_clear_mm: float = 25.0
     open_tol_mm: float = 1.0  # fingers this close to the grasp opening count as open
     yaw_tol_deg: float = 0.3  # flange yaw this close to the job's counts as there
 
@@ -298,7 +301,7 @@ class PickMachine:
         if st is PickState.LIFT:
             cmds = self._move(self._last_move[0] if self._last_move else rb.x,
                               self._last_move[1] if self._last_move else rb.y, job.travel_z, job.yaw_deg, travel)
-            if abs(rb.z - job.travel_z) < t.reach_tol_mm and now_ns - self.entered_ns >= t.lift_check_ms * 1e6:
+            if rb.z >= job.travel_z - t.lift_clear_mm and now_ns - self.entered_ns >= t.lift_check_ms * 1e6:
                 if not self._holding(inp):
                     return self._fail(now_ns, PickResult.DROPPED, "object lost during the lift")
                 self._enter("lifted", now_ns)

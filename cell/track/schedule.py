@@ -256,6 +256,7 @@ class InterceptPolicy(_PolicyBase):
         q = _xyzr(robot)
         budget = self.max_candidates
         waiting: PickPlan | None = None
+        blocked: PickPlan | None = None
         for _, _, _, t in ranked:
             budget -= 1
             if budget < 0:  # bounded time per call: the rest waits for the next call
@@ -264,10 +265,18 @@ class InterceptPolicy(_PolicyBase):
             choice = self._tool(t)
             if choice is None:
                 continue
+            clear = True
             if choice.tool == GRIPPER:
-                choice = self._clear_axis(t, choice, targets)  # type: ignore[arg-type]
+                choice, clear = self._clear_axis(t, choice, targets)  # type: ignore[arg-type]
             plan = self._intercept(t, choice, now_ns, s_now, v, q, up, down)
             if plan is None:
+                continue
+            if not clear:
+                # a finger would come down on a touching neighbour: pick something else first
+                # (often that neighbour, which frees this one); this one only if nothing else
+                self._reject("finger_blocked")
+                if blocked is None:
+                    blocked = plan
                 continue
             if plan.wait_s <= self.max_wait_s:
                 return plan
@@ -275,18 +284,20 @@ class InterceptPolicy(_PolicyBase):
             # if nothing can be picked meanwhile (then it is the pre-positioned next one)
             if waiting is None:
                 waiting = plan
+        if blocked is not None and (waiting is None or blocked.wait_s <= self.max_wait_s):
+            return blocked
         return waiting
 
-    def _clear_axis(self, t: Target, choice: ToolChoice, targets: Iterable[Target]) -> ToolChoice:
-        """A round object (fruit) may be gripped along any axis: when a finger would come down
-        on a touching neighbour, turn the closing axis to where both fingers land clear.  The
+    def _clear_axis(self, t: Target, choice: ToolChoice, targets: Iterable[Target]
+                    ) -> tuple[ToolChoice, bool]:
+        """Whether both fingers land clear of touching neighbours, and for a round object
+        (fruit), which may be gripped along any axis, the closing axis where they do.  The
         opening follows the object's measured extent along the new axis (10 % margin)."""
         w, ln = t.width_mm, t.length_mm
-        if not (w > 0.0 and ln <= self.round_ratio * w):
-            return choice
         near = [o for o in targets if o is not t and abs(o.bx0 - t.bx0) < 250.0 and abs(o.by - t.by) < 250.0]
-        if not near:
-            return choice
+        if not near or w <= 0.0:
+            return choice, True
+        rotatable = ln <= self.round_ratio * w
         tools = self.tools
         margin = min(max(self.book[t.label].opening_margin if t.label in self.book else tools.max_margin,
                          0.0), tools.max_margin)
@@ -310,7 +321,9 @@ class InterceptPolicy(_PolicyBase):
         a0 = t.angle_b
         c0 = clearance(a0)
         if c0 >= self.clear_mm:
-            return choice
+            return choice, True
+        if not rotatable:
+            return choice, False
         best_a, best_c = a0, c0
         for k in range(1, 12):  # every 15°
             a = a0 + math.radians(15.0 * k)
@@ -318,10 +331,11 @@ class InterceptPolicy(_PolicyBase):
             if c > best_c + 1.0:
                 best_a, best_c = a, c
         if best_a == a0:
-            return choice
+            return choice, False
         self._reject("axis_turned")
         opening = min(extent(best_a) * (1.0 + margin), tools.max_opening_mm)
-        return replace(choice, grasp_axis_deg=math.degrees(self.map.robot_yaw(best_a)), opening_mm=opening)
+        return (replace(choice, grasp_axis_deg=math.degrees(self.map.robot_yaw(best_a)), opening_mm=opening),
+                best_c >= self.clear_mm)
 
     def pre_position(self, now_ns: int, from_pose: Any, targets: Iterable[Target],
                      belt: BeltTracker, exclude: Iterable[int] = ()

@@ -1,4 +1,4 @@
-"""A round object's closing axis turns away from a touching neighbour."""
+"""A round object's closing axis turns away from a touching neighbour; a blocked elongated object waits."""
 from __future__ import annotations
 
 import math
@@ -23,7 +23,8 @@ def test_fruit_axis_turns_away_from_a_touching_neighbour(params, bmap):
     # a bottle touching the fruit downstream, lying across the belt: the +x finger lands on it
     bottle = _t(2, "plastic_bottle", 1000.0 + 37.0 + 33.0, 0.0, 66.0, 200.0, angle=0.0)
     choice, _ = choose_tool(fruit, book, params, pol.tools, bmap)
-    turned = pol._clear_axis(fruit, choice, [fruit, bottle])
+    turned, clear = pol._clear_axis(fruit, choice, [fruit, bottle])
+    assert clear
     assert turned.grasp_axis_deg != choice.grasp_axis_deg
     # the new axis is roughly across the belt (away from the bottle), the opening follows the
     # fruit's extent there and keeps the 10 % rule
@@ -31,7 +32,7 @@ def test_fruit_axis_turns_away_from_a_touching_neighbour(params, bmap):
     assert 45.0 <= d <= 135.0
     assert turned.opening_mm <= 1.1 * 74.0 + 1e-9
     # alone, it keeps the detected axis
-    assert pol._clear_axis(fruit, choice, [fruit]) == choice
+    assert pol._clear_axis(fruit, choice, [fruit]) == (choice, True)
 
 
 def test_elongated_objects_keep_their_axis(params, bmap):
@@ -40,5 +41,28 @@ def test_elongated_objects_keep_their_axis(params, bmap):
     a = _t(1, "plastic_bottle", 1000.0, 0.0, 65.0, 200.0)
     b = _t(2, "plastic_bottle", 1000.0 + 66.0, 0.0, 65.0, 200.0)
     choice, _ = choose_tool(a, book, params, pol.tools, bmap)
-    assert pol._clear_axis(a, choice, [a, b]) == choice
+    # side by side along the closing axis: the fingers of either land on the other
+    assert pol._clear_axis(a, choice, [a, b]) == (choice, False)
     assert math.isfinite(choice.opening_mm)
+    assert pol._clear_axis(a, choice, [a]) == (choice, True)
+
+
+def test_a_finger_blocked_target_is_picked_after_its_free_neighbour(params, bmap):
+    from .conftest import run_belt
+
+    book = recipe_book([RecipeView("plastic", frozenset({"plastic_bottle"}), tool="gripper", bin="plastic")])
+    pol = InterceptPolicy(params, book, bmap, in_workspace=lambda *a: True)
+    belt = run_belt(100.0)  # at 2 s, 100 mm travelled
+    now = 2_000_000_000
+    s_now = belt.position_at(now)
+    # b is further downstream (first by deadline), closing along the belt; a bottle lying along
+    # the belt just upstream of it is where b's upstream finger would land.  The blocker's own
+    # fingers close across the belt, clear of b: it is taken first, then b.
+    bx = params.upstream_mm + 300.0 - s_now
+    b = _t(1, "plastic_bottle", bx, 0.0, 65.0, 200.0, angle=0.0)
+    blocker = _t(2, "plastic_bottle", bx - 32.5 - 5.0 - 100.0, 0.0, 65.0, 200.0, angle=math.pi / 2)
+    assert pol._clear_axis(b, choose_tool(b, book, params, pol.tools, bmap)[0], [b, blocker])[1] is False
+    plan = pol.choose(now, (0.0, 0.0, -790.0, 0.0), [b, blocker], belt)
+    assert plan is not None and plan.target_id == blocker.id
+    plan = pol.choose(now, (0.0, 0.0, -790.0, 0.0), [b], belt)
+    assert plan is not None and plan.target_id == b.id
