@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Train the shipped detectors on frames rendered by the simulator (offline tool).
 
-    python tools/train_detector.py classical [--scenario paper-clean --scenario paper-complex]
+    python tools/train_detector.py classical [--scenario paper-clean --scenario dense ...]
         learns the classical detector's feature model → cell/vision/models/classical-sim.npz
     nice -n 19 python tools/train_detector.py yolo [--minutes 20]
         trains a tiny YOLOv8-layout detector with PyTorch (CPU) and exports
@@ -53,7 +53,7 @@ def collect_classical(source: str, scenario: str, seed: int, seconds: float, ste
         # Label by the object's outline as the camera sees it (base to top): a tall object's
         # blob is pushed away from the nadir (parallax), so its belt-plane centre can be
         # 30 mm from the truth's footprint centre at the frame edge.
-        boxes = [(t, outline_box(feed, t)) if hasattr(feed, "world") else (t, None)
+        boxes = [(t, outline_box(feed, t, hull=True)) if hasattr(feed, "world") else (t, None)
                  for t in fr.truth]
         for c, f in blobs:
             x0, y0, bw, bh = cv2.boundingRect(c)
@@ -77,8 +77,8 @@ def _iou(a: tuple[float, ...], b: tuple[float, ...]) -> float:
 
 
 def _label_blob(feed, fr, box, contour, boxes, gate_mm: float) -> str | None:
-    """The label a blob should get: the object whose seen outline it is, background, or
-    None when it is neither clearly one object nor clearly no object."""
+    """The label a blob should get: the object whose seen outline it is, background, a
+    cluster of several objects, or None when it is none of these clearly."""
     import cv2
 
     if all(b is None for _, b in boxes):  # a feed without object outlines: by distance
@@ -89,13 +89,26 @@ def _label_blob(feed, fr, box, contour, boxes, gate_mm: float) -> str | None:
         if best[1] is None or best[0] > gate_mm or best[1].label in DISTRACTORS:
             return BACKGROUND
         return best[1].label
-    scored = sorted(((_iou(box, b), t) for t, b in boxes if b is not None),
-                    key=lambda p: -p[0])
-    targets = [(i, t) for i, t in scored if t.label not in DISTRACTORS]
-    if scored and scored[0][0] >= 0.5:
-        t = scored[0][1]
-        return BACKGROUND if t.label in DISTRACTORS else t.label
-    if not targets or targets[0][0] < 0.1:
+    x, y = box[0], box[1]
+    w, h = box[2] - box[0], box[3] - box[1]
+    m = np.zeros((h, w), np.uint8)
+    cv2.drawContours(m, [contour], -1, 255, -1, offset=(-x, -y))
+    covered = []  # (fraction of the object's seen outline inside the blob, IoU, truth)
+    for t, b in boxes:
+        if b is None:
+            continue
+        hull = b[4]
+        hm = np.zeros((h, w), np.uint8)
+        cv2.fillConvexPoly(hm, np.round(hull - np.array([x, y])).astype(np.int32), 255)
+        area = max(cv2.contourArea(hull.astype(np.float32)), 1.0)
+        covered.append((cv2.countNonZero(cv2.bitwise_and(m, hm)) / area,
+                        _iou(box, b[:4]), t))
+    whole = [(f, i, t) for f, i, t in covered if f >= 0.5 and t.label not in DISTRACTORS]
+    if len(whole) >= 2:
+        return None  # several objects in one blob (a pile): no one label is right
+    if len(whole) == 1:
+        return whole[0][2].label if whole[0][1] >= 0.5 else None
+    if all(f < 0.1 or t.label in DISTRACTORS for f, _, t in covered):
         return BACKGROUND  # overlaps no target: a stain, a leaf, a scrap
     return None
 
@@ -145,7 +158,9 @@ def main(argv: list[str] | None = None) -> int:
     y.set_defaults(func=train_yolo)
     args = p.parse_args(argv)
     if getattr(args, "scenario", None) is None:
-        args.scenario = ["paper-clean", "paper-complex"]
+        # dense: many touching objects, so the split parts are learnt too (classical)
+        args.scenario = (["paper-clean", "paper-complex", "dense"] if args.what == "classical"
+                         else ["paper-clean", "paper-complex"])
     return int(args.func(args))
 
 
@@ -154,8 +169,9 @@ def main(argv: list[str] | None = None) -> int:
 YOLO_LABELS = ("plastic_bottle", "glass_bottle", "metal_can", "carton", "bag", "fruit", "other")
 
 
-def outline_box(feed, obj) -> tuple[float, float, float, float] | None:
-    """The pixel box of an object's visible outline (its top, as the camera sees it)."""
+def outline_box(feed, obj, hull: bool = False):
+    """The pixel box of an object's visible outline (its top, as the camera sees it):
+    (x1, y1, x2, y2), and with ``hull`` the outline's convex hull (k, 2) as a fifth item."""
     from cell.sim.objects import footprint
 
     o = next((w for w in feed.world.objects if w.oid == obj.oid), None)
@@ -168,6 +184,11 @@ def outline_box(feed, obj) -> tuple[float, float, float, float] | None:
     uv = feed.model.project(pts)
     x1, y1 = uv.min(0)
     x2, y2 = uv.max(0)
+    if hull:
+        import cv2
+
+        h = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2)
+        return float(x1), float(y1), float(x2), float(y2), h
     return float(x1), float(y1), float(x2), float(y2)
 
 

@@ -75,7 +75,9 @@ class SimFeed:
             edge = float(min(uv[:, 0].min(), self._w - 1 - uv[:, 0].max(),
                              uv[:, 1].min(), self._h - 1 - uv[:, 1].max()))
             inside = edge > 0.0
-            near = bool((uv[:, 0] > -50).any() and (uv[:, 0] < self._w + 50).any())
+            # Near the view on both image axes: the belt may run along u or v (camera mount).
+            near = bool(uv[:, 0].max() > -50 and uv[:, 0].min() < self._w + 50
+                        and uv[:, 1].max() > -50 and uv[:, 1].min() < self._h + 50)
             if not near:
                 continue
             out.append(TruthObject(o.oid, o.label, float(x), float(y), inside, float(o.width),
