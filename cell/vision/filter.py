@@ -222,8 +222,21 @@ class TargetFilter:
             mv = np.median(np.array(moves), axis=0)
             self._v = (0.7 * self._v[0] + 0.3 * float(mv[0]),
                        0.7 * self._v[1] + 0.3 * float(mv[1]))
+        n_old = len(self._tracks)
         for vi, v in enumerate(views):
             if vi not in used_v:
+                # Inside an unmatched object's predicted outline: that object, seen off-centre
+                # (its view jumped past the gate), or a fragment of it (a cut through a
+                # cluster at the frame edge) — never a new object.
+                host = self._host(v, t_exposure_ns, used_t, n_old)
+                if host is not None:
+                    tr = self._tracks[host]
+                    used_t.add(host)
+                    if self._similar(tr.best, v):
+                        self._add_view(tr, v)
+                    else:
+                        self._reject("fragment")
+                    continue
                 tr = _Track(self._next_id, v.x, v.y, v.t_ns, v)
                 self._next_id += 1
                 self._add_view(tr, v)
@@ -246,6 +259,27 @@ class TargetFilter:
             keep.append(tr)
         self._tracks = keep
         return out
+
+    def _host(self, v: _View, t_ns: int, used: set[int], n: int) -> int | None:
+        """The unmatched open object whose predicted outline holds the view's centre."""
+        for ti in range(n):
+            if ti in used:
+                continue
+            tr = self._tracks[ti]
+            dt = (t_ns - tr.t_ns) * 1e-9
+            dx = v.x - (tr.x + self._v[0] * dt)
+            dy = v.y - (tr.y + self._v[1] * dt)
+            a = math.radians(tr.best.angle_deg)  # short edge direction on the plane
+            across = dx * math.cos(a) + dy * math.sin(a)
+            along = -dx * math.sin(a) + dy * math.cos(a)
+            if abs(across) <= tr.best.width_mm / 2 and abs(along) <= tr.best.length_mm / 2:
+                return ti
+        return None
+
+    @staticmethod
+    def _similar(a: _View, b: _View, tol: float = 0.2) -> bool:
+        return (abs(a.width_mm - b.width_mm) <= tol * a.width_mm
+                and abs(a.length_mm - b.length_mm) <= tol * a.length_mm)
 
     def flush(self) -> list[Detection]:
         """End of stream: send every object not sent yet that has enough views."""

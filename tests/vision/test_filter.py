@@ -172,3 +172,27 @@ def test_parallax_from_motion_and_prior(mode):
     f0 = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit"), p2p)
     d0 = run(f0, frames + [[]] * 20)[0]
     assert abs(d0.y_mm - 100.0) > 2.5
+
+
+def test_a_fragment_of_a_known_object_starts_no_new_one():
+    """A cut through a cluster at the frame edge leaves a piece of an object whose centre is
+    beyond the merge gate but inside the object's outline: not a second object."""
+    f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit"), p2p)
+    frames = [[box_at(60 + 10 * i, 150, w_mm=60, l_mm=160)] for i in range(6)]
+    # Next frames: only the piece 50 mm off-centre across the belt (half its length) is seen.
+    frames += [[box_at(60 + 10 * i, 200, w_mm=60, l_mm=60)] for i in range(6, 10)]
+    out = run(f, frames + [[]] * 20)
+    assert len(out) == 1
+    assert out[0].y_mm == pytest.approx(150.0) and out[0].length_mm == pytest.approx(160.0)
+    assert f.rejected["fragment"] >= 1
+
+
+def test_an_object_seen_off_centre_rejoins_its_track():
+    """A whole view that jumped past the gate (the object was merged with a neighbour for a
+    few frames) but lies inside the predicted outline continues the same object."""
+    f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit", max_missed=5), p2p)
+    frames = [[box_at(60 + 10 * i, 150, w_mm=60, l_mm=160)] for i in range(5)]
+    frames += [[]] * 2 + [[box_at(60 + 10 * i + 28, 150, w_mm=60, l_mm=160)]
+                          for i in range(7, 12)]
+    out = run(f, frames + [[]] * 20)
+    assert len(out) == 1 and len({d.track_id for d in out}) == 1
