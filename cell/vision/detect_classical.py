@@ -58,6 +58,7 @@ class ClassicalConfig:
     # with its neck is ~0.9; pieces of a half-visible cluster are less)
     k: int = 7
     model: str = ""  # learnt feature model (.npz); "" = the shipped one, "none" = no model
+    centroid_labels: tuple[str, ...] = ("bag",)  # centre = area centroid, not box centre
     # Learnt classes that are not targets (leaves, scraps, belt stains): never reported.
     ignore: tuple[str, ...] = ("distractor",)
 
@@ -422,7 +423,14 @@ class ClassicalDetector:
             if self.names[cid] in self.cfg.ignore:
                 continue
             x, y, w, h = cv2.boundingRect(c)
-            out.append(from_min_area_rect(cv2.minAreaRect(c), self.names[cid], conf, cid,
+            rect = cv2.minAreaRect(c)
+            if self.names[cid] in self.cfg.centroid_labels:
+                # Irregular outline: the area centroid is steadier than the box centre
+                # (which follows the extreme points) and is where a suction cup holds best.
+                mo = cv2.moments(c)
+                if mo["m00"] > 0:
+                    rect = ((mo["m10"] / mo["m00"], mo["m01"] / mo["m00"]), rect[1], rect[2])
+            out.append(from_min_area_rect(rect, self.names[cid], conf, cid,
                                           box=(float(x), float(y), float(x + w), float(y + h))))
         t3 = time.perf_counter_ns()
         self.last_times = StageTimes(pre_ns=t1 - t0, infer_ns=t2 - t1, post_ns=t3 - t2)
