@@ -101,3 +101,24 @@ def test_feature_model_fit_save_load(tmp_path):
     got = sorted((round(d.cx), d.label) for d in det2.detect(img))
     assert [g[1] for g in got] == ["carton", "fruit"]
     assert all(d.confidence > 0.5 for d in det2.detect(img))
+
+
+@pytest.mark.parametrize("envelope", [1, 0])
+def test_sharp_static_edge_beside_the_belt_is_belt(envelope):
+    """A bright rail with a sharp edge (blurred in the low-resolution belt model) must not
+    be foreground, or it joins every object lying next to it into one blob."""
+    det = detector(bg_envelope=envelope)
+    dets = []
+    for i in range(60):
+        f = belt(seed=i)
+        f[:, :101] = (170, 172, 168)  # the rail, its edge between two model cells
+        y = 40 + 8 * i  # a can rolling down the belt 6 px from the rail
+        if i >= 45:
+            rect(f, (142, y), (70, 120), 0.0, (40, 40, 190))
+        dets = det.detect(f)
+    if envelope:
+        assert len(dets) == 1, [d.box for d in dets]
+        assert dets[0].cx == pytest.approx(142, abs=3)
+        assert dets[0].width_px == pytest.approx(70, abs=4)
+    else:  # the case the colour range exists for
+        assert not any(d.width_px == pytest.approx(70, abs=4) for d in dets)
