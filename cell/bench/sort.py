@@ -117,10 +117,28 @@ def _print(d: dict[str, Any]) -> None:
               f"{c['missed']:7d} {c['dropped']:7d} {c['broken']:6d} {c['wrong_bin']:9d}")
 
 
+def compare_policies(cfg: Config, scenario_name: str, **kw: Any) -> dict[str, Any]:
+    """Both policies on the same scenario, seed and calibration: the intercept / baseline ratio
+    of successful picks."""
+    runs = {pol: run_sort_bench(cfg, scenario_name, policy=pol, **kw) for pol in ("intercept", "baseline")}
+    base = runs["baseline"]["successful"]
+    return {**runs, "ratio": runs["intercept"]["successful"] / base if base else math.inf}
+
+
 def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
-    d = run_sort_bench(cfg, args.scenario, policy=args.policy, minutes=args.minutes, seed=args.seed,
-                       detector=args.detector)
+    kw = dict(minutes=args.minutes, seed=args.seed, detector=args.detector)
+    if args.policy == "both":
+        d = compare_policies(cfg, args.scenario, **kw)
+        if args.json:
+            print(json.dumps(d, default=float))
+        else:
+            _print(d["intercept"])
+            _print(d["baseline"])
+            print(f"intercept / baseline successful picks: {d['ratio']:.2f}x "
+                  f"({d['intercept']['successful']} / {d['baseline']['successful']}, same scenario, seed and calibration)")
+        return 0
+    d = run_sort_bench(cfg, args.scenario, policy=args.policy, **kw)
     if args.json:
         print(json.dumps(d, default=float))
     else:
@@ -132,7 +150,8 @@ def register_bench(bench: argparse._SubParsersAction) -> None:
     p = bench.add_parser("sort", help="sorting throughput and success in lockstep, judged by the truth log")
     p.add_argument("--config", default="cell.yaml")
     p.add_argument("--scenario", default="paper-clean")
-    p.add_argument("--policy", choices=("intercept", "baseline"), default="intercept")
+    p.add_argument("--policy", choices=("intercept", "baseline", "both"), default="intercept",
+                   help="both: run the two on the same scenario, seed and calibration and report the ratio")
     p.add_argument("--minutes", type=float, default=10.0, help="simulated minutes")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--detector", choices=("classical", "onnx"), default="classical")
