@@ -43,13 +43,17 @@ def _spawn_sim(scenario: str, seed: int | None, truth: Path, log: Path) -> tuple
 def _calibration(cfg: Config, scenario: Any, recalibrate: bool, log: Any) -> None:
     from cell.calib.calfile import CalibFileError, load_calibration, write_calibration
 
+    from cell.bench.simcalib import chain_error, run_sim_calibration, scenario_digest
+
     if not recalibrate:
         try:
-            load_calibration(cfg.paths.calibration)
-            return
+            old = load_calibration(cfg.paths.calibration)
+            if old.inputs.get("scenario_digest") == scenario_digest(scenario):
+                return
+            log.info("calibration.stale", path=str(cfg.paths.calibration),
+                     why=f"made on {old.inputs.get('source', 'another cell')!r}, not on this scenario file")
         except CalibFileError:
             pass
-    from cell.bench.simcalib import chain_error, run_sim_calibration
 
     log.info("calibration.start", how="three HECE-IC steps in the simulator", scenario=scenario.name)
     cal = run_sim_calibration(scenario, 101)

@@ -81,6 +81,18 @@ def _run_belt_until(sim: LockstepPlant, t: int, marker_x_w: float, speed_pct: fl
     return t
 
 
+def scenario_digest(scenario: Scenario) -> str:
+    """Fingerprint of the scenario file a calibration was made on: a calibration of another
+    camera mount or cell geometry must not be reused (the name alone does not change)."""
+    import hashlib
+    from pathlib import Path
+
+    try:
+        return hashlib.sha256(Path(scenario.file).read_bytes()).hexdigest()[:16]
+    except OSError:
+        return ""
+
+
 def run_sim_calibration(scenario: Scenario, seed: int, *, downstream_touches: int = 1, noise: str | None = None,
                         method: str = "joint", speed_pct: float = 20.8) -> SimCalibration:
     sim = LockstepPlant.build(scenario, seed=seed, render=True, start_belt=False, spawn=False)
@@ -105,6 +117,7 @@ def run_sim_calibration(scenario: Scenario, seed: int, *, downstream_touches: in
     result = solve(touches, method)
     rms = float(np.mean([r.reproj_rms_px for r in cam.images if r.accepted]))
     calib = CalibFile(result, cam.model, inputs={"source": f"simulator {scenario.name} seed {seed}",
+                                                 "scenario_digest": scenario_digest(scenario),
                                                  "e0": e0, "e1": e1, "e2": e2})
     return SimCalibration(calib, touches, rms, sum(1 for r in cam.images if r.accepted))
 
