@@ -119,14 +119,29 @@ def _on_border(d: RawDetection, shape: tuple[int, ...], m: float) -> bool:
     return x1 <= m or y1 <= m or x2 >= w - 1 - m or y2 >= h - 1 - m
 
 
+def feed_filter_config(feed: Feed, **kw: object) -> FilterConfig:
+    """The filter the cell would run for this feed: its belt motion, camera centre and
+    region of interest (the belt between its edges, as ``cell.yaml`` gives it the cell)."""
+    width = getattr(feed, "belt_width_mm", None)
+    half = width / 2.0 if width else math.inf
+    mid = float(getattr(feed, "belt_centre_across_mm", 0.0))
+    args: dict[str, object] = dict(
+        belt_speed_mm_s=feed.belt_speed_mm_s, belt_direction_deg=feed.belt_direction_deg,
+        camera_centre_mm=getattr(feed, "camera_centre_mm", None),
+        roi_across_mm=(mid - half, mid + half))
+    args.update(kw)
+    return FilterConfig(**args)  # type: ignore[arg-type]
+
+
 def run_bench(feed: Feed, detector: Detector, seconds: float = 20.0,
               filter_cfg: FilterConfig | None = None, gate_mm: float = 30.0,
               warmup_frames: int = 5) -> dict[str, object]:
     """Run the chain over ``seconds`` of camera time; returns the JSON-able figures."""
-    fcfg = filter_cfg or FilterConfig(belt_speed_mm_s=feed.belt_speed_mm_s,
-                                      belt_direction_deg=feed.belt_direction_deg,
-                                      camera_centre_mm=getattr(feed, "camera_centre_mm", None))
+    fcfg = filter_cfg or feed_filter_config(feed)
     filt = TargetFilter(fcfg, feed.pixel_to_plane)
+    roi = fcfg.roi_across_mm
+    a = math.radians(fcfg.belt_direction_deg)
+    dirn = (math.cos(a), math.sin(a))
     n_frames = int(seconds * feed.fps)
     period = 1.0 / feed.fps
     grab, pre, infer, post, total = [], [], [], [], []
@@ -172,8 +187,16 @@ def run_bench(feed: Feed, detector: Detector, seconds: float = 20.0,
         # Same rule as the filter: boxes near the edge are partial views; an object is
         # scored only when its whole outline is clear of that margin.
         margin = fcfg.border_margin_px
-        scored = [d for d in raws if not _on_border(d, fr.image.shape, margin)]
-        dpos = [(d.label, *feed.pixel_to_plane(d.cx, d.cy)) for d in scored]
+        # And the filter's region of interest: what lies beside the belt is never a target.
+        scored, dpos = [], []
+        for d in raws:
+            if _on_border(d, fr.image.shape, margin):
+                continue
+            x, y = feed.pixel_to_plane(d.cx, d.cy)
+            if not roi[0] <= -x * dirn[1] + y * dirn[0] <= roi[1]:
+                continue
+            scored.append(d)
+            dpos.append((d.label, x, y))
         m = _match(dpos, list(fr.truth), gate_mm)
         matched_d = {a for a, _, _ in m}
         matched_t = {b for _, b, _ in m}

@@ -34,18 +34,14 @@ def make_feed(source: str, scenario: str, seed: int | None = None):  # -> Feed
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from cell.vision.bench import format_table, run_bench, to_json
-    from cell.vision.filter import FilterConfig
+    from cell.vision.bench import feed_filter_config, format_table, run_bench, to_json
 
     feed = make_feed(args.source, args.scenario, args.seed)
     if args.min_confidence is None:  # the operating point of each detector
         args.min_confidence = 0.5 if args.detector == "onnx" else 0.3
     det = make_detector(args.detector, args.model, args.labels, args.threads,
                         conf=args.min_confidence)
-    fcfg = FilterConfig(belt_speed_mm_s=feed.belt_speed_mm_s,
-                        belt_direction_deg=feed.belt_direction_deg, emit=args.emit,
-                        min_confidence=args.min_confidence,
-                        camera_centre_mm=getattr(feed, "camera_centre_mm", None))
+    fcfg = feed_filter_config(feed, emit=args.emit, min_confidence=args.min_confidence)
     r = run_bench(feed, det, seconds=args.seconds, filter_cfg=fcfg)
     r["detector"] = args.detector
     r["scenario"] = args.scenario if args.source == "sim" else ""

@@ -63,6 +63,10 @@ class FilterConfig:
     parallax: str = "auto"  # "auto" (motion, else prior) | "prior" | "off"
     parallax_span_mm: float = 120.0
     parallax_max_resid_mm: float = 2.0  # along-belt fit residual (std) for the motion estimate
+    # Centre from a straight-line fit of all views (a belt moves objects on straight lines)
+    # at the best view's time, once this many views exist: a noisy detector's centre
+    # jitter averages out.  0 = the best view's own centre.
+    fit_min_views: int = 4
     max_height_mm: float = 150.0  # taller outlines are not believed
     # Outline height above the belt per label: a × width + b (mm); "*" for the rest.
     height_prior: tuple[tuple[str, float, float], ...] = (
@@ -101,6 +105,8 @@ class _Track:
     emitted: bool = False
     ts: list[float] = field(default_factory=list)  # view times (s) and along-belt positions
     along: list[float] = field(default_factory=list)
+    xs: list[float] = field(default_factory=list)  # plane positions of the views
+    ys: list[float] = field(default_factory=list)
 
 
 class TargetFilter:
@@ -300,11 +306,30 @@ class TargetFilter:
         tr.x, tr.y, tr.t_ns = v.x, v.y, v.t_ns
         tr.ts.append(v.t_ns * 1e-9)
         tr.along.append(v.x * self._dir[0] + v.y * self._dir[1])
+        tr.xs.append(v.x)
+        tr.ys.append(v.y)
         tr.hits += 1
         tr.missed = 0
         tr.votes[v.raw.label] = tr.votes.get(v.raw.label, 0.0) + v.raw.confidence
         if v.score > tr.best.score or tr.best is v:
             tr.best = v
+
+    @staticmethod
+    def _fit_at(tr: _Track, t: float) -> tuple[float, float]:
+        """Plane position at ``t`` from a line fit of the views, outliers dropped once."""
+        ts = np.array(tr.ts) - t
+        P = np.column_stack([tr.xs, tr.ys])
+        A = np.column_stack([np.ones_like(ts), ts])
+        keep = np.ones(len(ts), bool)
+        for _ in range(2):
+            coef, *_ = np.linalg.lstsq(A[keep], P[keep], rcond=None)
+            r = np.hypot(*(P - A @ coef).T)
+            lim = max(3.0, 3.0 * float(np.median(r[keep])))
+            new = r <= lim
+            if new.sum() < 3 or (new == keep).all():
+                break
+            keep = new
+        return float(coef[0, 0]), float(coef[0, 1])
 
     def prior_height(self, label: str, width_mm: float) -> float:
         """Outline height for a label from its apparent width (solved for the parallax)."""
@@ -344,6 +369,8 @@ class TargetFilter:
         label = max(tr.votes.items(), key=lambda kv: kv[1])[0]
         b = tr.best
         x, y, w, ln = b.x, b.y, b.width_mm, b.length_mm
+        if self.cfg.fit_min_views and len(tr.ts) >= self.cfg.fit_min_views:
+            x, y = self._fit_at(tr, b.t_ns * 1e-9)
         k, _ = self.parallax_k(tr, label)
         cam = self.cfg.camera_centre_mm
         if cam is not None and k != 1.0:

@@ -49,6 +49,9 @@ class SimFeed:
         # it from the encoder velocity and the calibrated Ke.
         self.belt_speed_mm_s = float(self.world.belt.speed_mm_s)
         self.belt_direction_deg = 0.0  # the world frame's x is the true belt direction
+        # The belt between its edges (world y = 0 is its centre line): the filter's ROI.
+        self.belt_width_mm = float(self.scenario.belt_width_mm)
+        self.belt_centre_across_mm = 0.0
         self.model = cam.model
         self.pixel_to_plane = TrueCameraMap(cam.model)
         spec = cam.spec

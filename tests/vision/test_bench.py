@@ -35,3 +35,29 @@ def test_cli_registers_bench():
     args = p.parse_args(["vision", "--source", "synth", "--detector", "onnx", "--seconds", "3",
                          "--json"])
     assert args.func is not None and args.detector == "onnx" and args.json
+
+
+def test_bench_scores_only_the_belt_between_its_edges():
+    """What a detector sees beside the belt (a rail taken for a bottle) is outside the
+    filter's region of interest: neither a false view nor a false object."""
+    from cell.vision.detector import from_box
+
+    class RailToo:
+        def __init__(self) -> None:
+            self.inner = ClassicalDetector(ClassicalConfig(model="none"))
+            self.last_times = self.inner.last_times
+
+        def detect(self, img):
+            out = self.inner.detect(img)
+            self.last_times = self.inner.last_times
+            # A "bottle" along the rail at v ≈ 570 px (425 mm across in this feed).
+            return out + [from_box(200.0, 550.0, 500.0, 585.0, "plastic_bottle", 0.9, 0)]
+
+    feed = SynthFeed(fps=15.0, speed_mm_s=300.0, seed=3)
+    # The synthetic belt: 0 … 450 mm across (image v), objects within it.
+    feed.belt_width_mm, feed.belt_centre_across_mm = 400.0, 200.0
+    r = run_bench(feed, RailToo(), seconds=4.0)
+    assert r["precision"] > 0.95 and r["objects"]["fp"] == 0
+    del feed.belt_width_mm  # without the belt's edges the rail counts against the detector
+    r = run_bench(feed, RailToo(), seconds=4.0)
+    assert r["precision"] < 0.9

@@ -196,3 +196,17 @@ def test_an_object_seen_off_centre_rejoins_its_track():
                           for i in range(7, 12)]
     out = run(f, frames + [[]] * 20)
     assert len(out) == 1 and len({d.track_id for d in out}) == 1
+
+
+@pytest.mark.parametrize("fit", [4, 0])
+def test_centre_from_the_line_through_all_views(fit):
+    """A detector whose centres jitter: the line through every view (the belt moves objects
+    on straight lines) places the object better than its best view alone."""
+    f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit", fit_min_views=fit), p2p)
+    jitter = [6.0, -6.0, 5.0, -5.0, 6.0, -6.0, 5.0, -5.0, 6.0, -6.0]
+    frames = [[box_at(100 + 10 * i + j / 2, 150 + j)] for i, j in enumerate(jitter)]
+    out = run(f, frames + [[]] * 20)
+    assert len(out) == 1
+    t = out[0].t_exposure_ns / DT - 1  # frame index of the best view
+    err = math.hypot(out[0].x_mm - (100 + 10 * t), out[0].y_mm - 150)
+    assert (err < 2.5) if fit else (err > 5.0)
