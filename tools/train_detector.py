@@ -155,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     y.add_argument("--size", type=int, default=320, help="network input (square)")
     y.add_argument("--threads", type=int, default=2)
     y.add_argument("--out", default="")
+    y.add_argument("--resume", default="", help="continue from the checkpoint a previous run "
+                   "wrote (var/<model>.pt): training time on a shared host adds up")
     y.set_defaults(func=train_yolo)
     args = p.parse_args(argv)
     if getattr(args, "scenario", None) is None:
@@ -326,6 +328,9 @@ def train_yolo(args: argparse.Namespace) -> int:
     print(f"{len(X)} frames, {int(pos_t.sum())} positive cells, "
           f"{time.monotonic() - t_start:.0f} s", flush=True)
     model = build_model(nc)
+    if args.resume:
+        model.load_state_dict(torch.load(args.resume, map_location="cpu"))
+        print(f"resumed from {args.resume}", flush=True)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=1e-4)
     budget = args.minutes * 60.0 - (time.monotonic() - t_start) - 60.0
     bs = 16
@@ -385,6 +390,11 @@ def train_yolo(args: argparse.Namespace) -> int:
     model.decode = True
     out = Path(args.out or MODELS / "sim-yolo.onnx")
     out.parent.mkdir(parents=True, exist_ok=True)
+    # The weights, to continue training later (not shipped: the cell needs only the ONNX).
+    ckpt = ROOT / "var" / (out.stem + ".pt")
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(model.state_dict(), ckpt)
+    print(f"checkpoint {ckpt} (--resume it to train on)")
     torch.onnx.export(model, (torch.zeros(1, 3, size, size),), str(out), dynamo=False,
                       input_names=["images"], output_names=["output0"], opset_version=17)
     import onnx
