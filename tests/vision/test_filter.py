@@ -210,3 +210,33 @@ def test_centre_from_the_line_through_all_views(fit):
     t = out[0].t_exposure_ns / DT - 1  # frame index of the best view
     err = math.hypot(out[0].x_mm - (100 + 10 * t), out[0].y_mm - 150)
     assert (err < 2.5) if fit else (err > 5.0)
+
+
+def test_belt_along_image_v_turned_camera():
+    """The camera turned 90° on its mount: the belt runs along image v.  Merging, the
+    parallax estimate from motion and the fragment rule hold in any orientation."""
+    def p2p_v(u: float, v: float) -> tuple[float, float]:
+        return (v * MM_PER_PX, -u * MM_PER_PX)  # plane x (along the belt) = image v
+
+    def box_v(x_mm, y_mm, w_mm, l_mm):  # long edge across the belt (image u)
+        u, v = -y_mm / MM_PER_PX, x_mm / MM_PER_PX
+        hw, hl = w_mm / MM_PER_PX / 2, l_mm / MM_PER_PX / 2
+        return from_box(u - hl, v - hw, u + hl, v + hw, "metal_can", 0.9, 0)
+
+    N = (150.0, -200.0, 800.0)  # nadir at the image centre (u 400, v 300)
+    k = 800.0 / (800.0 - 48.0)
+    cfg = FilterConfig(belt_speed_mm_s=100.0, emit="exit", camera_centre_mm=N)
+    f = TargetFilter(cfg, p2p_v)
+    frames, true_pos = [], []
+    for i in range(20):
+        x, y = 50 + 10 * i, -150.0
+        true_pos.append((x, y))
+        qx, qy = N[0] + k * (x - N[0]), N[1] + k * (y - N[1])
+        frames.append([box_v(qx, qy, 60 * k, 120 * k)])
+    out = run(f, frames + [[]] * 20)
+    assert len(out) == 1
+    d = out[0]
+    i = d.t_exposure_ns // DT - 1
+    assert (d.x_mm, d.y_mm) == pytest.approx(true_pos[i], abs=0.3)
+    assert (d.width_mm, d.length_mm) == pytest.approx((60.0, 120.0), abs=0.3)
+    assert d.angle_deg == pytest.approx(0.0, abs=0.5)  # grasp axis along the belt
