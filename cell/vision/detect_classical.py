@@ -5,7 +5,11 @@ per-pixel belt background: a temporal median of low-resolution frames, which lea
 lens shading, the belt's streaks and anything static beside the belt, while objects,
 riding the belt, never stay long enough on one pixel to enter it.
 Blobs are cleaned by morphology; blobs much less solid than their hull (touching
-objects) are split by a distance-transform watershed.
+objects) are cut between two deep convexity defects.  A blob unlike every learnt example
+(objects lying on each other) is cut along the dark lines inside it — outlines and the
+contact shadow of the object on top — by a watershed, and kept cut if the parts are
+recognised objects of different classes.  The belt model compares each pixel with the
+belt's local colour range, so sharp static edges beside the belt (rails) stay belt.
 
 Classification: a k-nearest-neighbour vote over standardised features (saturation-weighted
 hue histogram, colour means, lightness spread, aspect ratio, solidity, extent,
@@ -56,6 +60,14 @@ class ClassicalConfig:
     split_colour_min: float = 25.0  # … or parts this different in colour (Lab L1)
     edge_part_solidity: float = 0.87  # inner part of an edge cluster: a whole object (a bottle
     # with its neck is ~0.9; pieces of a half-visible cluster are less)
+    # A blob unlike every learnt example (standardised feature distance to the nearest one
+    # above this; learnt objects are ~1) may be a pile of objects lying on each other: it
+    # is cut along the dark lines inside it (outlines, contact shadows) and the cut is kept
+    # if every part looks more like a learnt object than the whole did.
+    novel_dist: float = 2.5
+    pile_split: bool = True
+    pile_line: float = 8.0  # black-hat lightness that makes a dark line
+    pile_part_solidity: float = 0.75
     k: int = 7
     model: str = ""  # learnt feature model (.npz); "" = the shipped one, "none" = no model
     centroid_labels: tuple[str, ...] = ("bag",)  # centre = area centroid, not box centre
@@ -82,6 +94,7 @@ class ClassicalDetector:
         self._frame_up = -1
         self._k_open = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(cfg.open_px),) * 2)
         self._k_close = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (_odd(cfg.close_px),) * 2)
+        self._k_line = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (9, 9))
         self._w = np.array([cfg.l_weight, 1.0, 1.0], np.float32)
         self.X: np.ndarray | None = None
         self.y: np.ndarray | None = None
@@ -123,10 +136,20 @@ class ClassicalDetector:
 
     def classify(self, f: np.ndarray) -> tuple[int, float]:
         """(class id, confidence) for one feature vector."""
+        cid, conf, _ = self.classify_d(f)
+        return cid, conf
+
+    def classify_d(self, f: np.ndarray) -> tuple[int, float, float]:
+        """(class id, confidence, distance to the nearest learnt example)."""
         if self.X is None or self.y is None or len(self.X) == 0:
-            return (self.names.index("other") if "other" in self.names else 0), 0.5
+            return (self.names.index("other") if "other" in self.names else 0), 0.5, 0.0
         z = (f - self.mu) / self.sd
         d = np.einsum("ij,ij->i", self.X - z, self.X - z)
+        cid, conf = self._vote(d)
+        return cid, conf, float(np.sqrt(d.min()))
+
+    def _vote(self, d: np.ndarray) -> tuple[int, float]:
+        assert self.y is not None
         k = min(self.cfg.k, len(d))
         nn = np.argpartition(d, k - 1)[:k]
         w = 1.0 / (np.sqrt(d[nn]) + 0.5)
@@ -410,6 +433,87 @@ class ClassicalDetector:
         return [(c, self.features(frame_bgr, lab, c, self._bg_full))
                 for c in self.blobs(mask, lab)]
 
+    def _classified(self, frame_bgr: np.ndarray, lab: np.ndarray, contours: list[np.ndarray]
+                    ) -> list[tuple[np.ndarray, int, float]]:
+        """(contour, class, confidence) per object; novel blobs are tried as piles."""
+        out = []
+        novel = (self.cfg.novel_dist if self.cfg.pile_split and self.X is not None
+                 and len(self.X) else math.inf)
+        for c in contours:
+            cid, conf, dist = self.classify_d(self.features(frame_bgr, lab, c, self._bg_full))
+            # (At the frame edge every blob is unlike a whole object: partial, not a pile.)
+            if dist > novel and not self._touches(c, lab.shape[1], lab.shape[0]):
+                parts = self._pile_split(lab, c)
+                if len(parts) > 1:
+                    cls = [self.classify_d(self.features(frame_bgr, lab, p, self._bg_full))
+                           for p in parts]
+                    # Kept if some part is a clearly recognised object; the largest part
+                    # still unlike anything learnt (half covered) takes the whole blob's
+                    # class, unless a recognised part already has it.
+                    # Parts all of one class are one object cut along its own lines (a
+                    # carton's fold, its print): the blob stays whole.
+                    known = {pid for pid, _, d in cls if d <= novel}
+                    if known:
+                        rest = [i for i, (_, _, d) in enumerate(cls) if d > novel]
+                        big = max(rest, key=lambda i: cv2.contourArea(parts[i]), default=-1)
+                        got = [(p, cid, conf) if i == big and cid not in known else (p, pid, pc)
+                               for i, (p, (pid, pc, _)) in enumerate(zip(parts, cls))]
+                        if len({g[1] for g in got
+                                if self.names[g[1]] not in self.cfg.ignore}) >= 2:
+                            out += got
+                            continue
+            out.append((c, cid, conf))
+        return out
+
+    def _pile_split(self, lab: np.ndarray, c: np.ndarray) -> list[np.ndarray]:
+        """Objects lying on each other → one contour each, cut along the dark lines inside
+        the blob (an outline's dark rim, the contact shadow of the object on top).
+
+        Dark lines: black-hat of lightness.  What remains of the blob are markers (the
+        sizeable pieces), and a watershed gives every blob pixel to one of them.  A part
+        enclosed by another (print on a carton) is dropped; parts must be object-sized,
+        object-wide and fairly convex, or the blob stays whole.
+        """
+        cfg = self.cfg
+        x, y, w, h = cv2.boundingRect(c)
+        m = np.zeros((h, w), np.uint8)
+        cv2.drawContours(m, [c], -1, 255, -1, offset=(-x, -y))
+        L = lab[y:y + h, x:x + w, 0]
+        bh = cv2.morphologyEx(L, cv2.MORPH_BLACKHAT, self._k_line)
+        inner = cv2.bitwise_and(m, cv2.compare(bh, cfg.pile_line, cv2.CMP_LT))
+        inner = cv2.morphologyEx(inner, cv2.MORPH_OPEN, self._k_close)  # thin strips go
+        n, cc, st, _ = cv2.connectedComponentsWithStats(inner, connectivity=4)
+        markers = np.zeros((h, w), np.int32)
+        k = 0
+        for i in range(1, n):
+            if st[i, cv2.CC_STAT_AREA] >= cfg.split_min_part_px / 3:
+                k += 1
+                markers[cc == i] = k
+        if k < 2:
+            return [c]
+        markers[m == 0] = k + 1  # the belt around the blob
+        img = cv2.cvtColor(L, cv2.COLOR_GRAY2BGR)
+        cv2.watershed(img, markers)
+        parts = []
+        for r in range(1, k + 1):
+            pm = cv2.morphologyEx(((markers == r) & (m > 0)).astype(np.uint8), cv2.MORPH_CLOSE,
+                                  self._k_close)
+            cs, _ = cv2.findContours(pm, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            if cs:
+                parts.append(max(cs, key=cv2.contourArea))
+        areas = [cv2.contourArea(p) for p in parts]
+        cents = [cv2.minAreaRect(p)[0] for p in parts]
+        parts = [p for i, p in enumerate(parts)
+                 if not any(j != i and areas[j] > areas[i]
+                            and cv2.pointPolygonTest(parts[j], cents[i], False) > 0
+                            for j in range(len(parts)))]
+        parts = [p for p in parts if cv2.contourArea(p) >= cfg.split_min_part_px
+                 and min(cv2.minAreaRect(p)[1]) >= cfg.split_min_width_px
+                 and self._solidity(p) >= cfg.pile_part_solidity]
+        if len(parts) < 2:
+            return [c]
+        return [p + np.array([x, y], np.int32) for p in parts]
+
     def detect(self, frame_bgr: np.ndarray) -> list[RawDetection]:
         t0 = time.perf_counter_ns()
         lab = self._lab(frame_bgr)
@@ -418,8 +522,7 @@ class ClassicalDetector:
         contours = self.blobs(mask, lab)
         t2 = time.perf_counter_ns()
         out = []
-        for c in contours:
-            cid, conf = self.classify(self.features(frame_bgr, lab, c, self._bg_full))
+        for c, cid, conf in self._classified(frame_bgr, lab, contours):
             if self.names[cid] in self.cfg.ignore:
                 continue
             x, y, w, h = cv2.boundingRect(c)

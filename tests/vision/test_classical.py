@@ -122,3 +122,60 @@ def test_sharp_static_edge_beside_the_belt_is_belt(envelope):
         assert dets[0].width_px == pytest.approx(70, abs=4)
     else:  # the case the colour range exists for
         assert not any(d.width_px == pytest.approx(70, abs=4) for d in dets)
+
+
+def _carton(img, c, ang, fold=False):
+    rect(img, c, (190, 110), ang, (60, 60, 170))
+    pts = cv2.boxPoints((c, (190, 110), ang))
+    cv2.polylines(img, [np.round(pts).astype(np.int32)], True, (40, 40, 115), 3, cv2.LINE_AA)
+    if fold:  # a dark crease across the carton, as a pile's outline would be
+        a = np.radians(ang + 90)
+        d = np.array([np.cos(a), np.sin(a)]) * 55
+        p0, p1 = np.round(np.array(c) - d).astype(int), np.round(np.array(c) + d).astype(int)
+        cv2.line(img, tuple(map(int, p0)), tuple(map(int, p1)), (30, 30, 90), 3, cv2.LINE_AA)
+
+
+def _fruit(img, c, r=45):
+    cv2.circle(img, c, r + 3, (20, 20, 20), -1, cv2.LINE_AA)  # its dark rim / contact shadow
+    cv2.circle(img, c, r, (40, 200, 230), -1, cv2.LINE_AA)
+
+
+def _pile_model(**kw) -> ClassicalDetector:
+    # A toy model: its examples hardly vary, so feature distances are large; the novelty
+    # threshold is scaled to it.
+    det = detector(novel_dist=80.0, **kw)
+    X, Y = [], []
+    for i in range(8):
+        img = belt(seed=i)
+        _carton(img, (220 + 8 * i, 300), 12.0 * i)
+        _fruit(img, (600, 200 + 20 * i), 42 + i)
+        for c, f in det.extract(img):
+            X.append(f)
+            Y.append("carton" if cv2.contourArea(c) > 12000 else "fruit")
+    det.fit(np.array(X), Y)
+    return det
+
+
+def test_a_fruit_lying_on_a_carton_is_two_objects():
+    img = belt(seed=50)
+    _carton(img, (350, 300), 20.0)
+    _fruit(img, (420, 250), 45)
+    got = sorted((d.label, round(d.cx), round(d.cy)) for d in _pile_model().detect(img))
+    assert [g[0] for g in got] == ["carton", "fruit"], got
+    assert got[1][1:] == pytest.approx((420, 250), abs=4)
+    # Only blobs unlike every learnt example are taken apart.
+    never = _pile_model(pile_split=False).detect(img)
+    assert len(never) == 1
+
+
+def test_one_object_cut_by_its_own_crease_stays_whole():
+    img = belt(seed=51)
+    _carton(img, (350, 300), 20.0, fold=True)
+    det = _pile_model()
+    img2 = img.copy()
+    img2[:, :, 0] = np.clip(img2[:, :, 0].astype(int) + 60, 0, 255)  # unlike any example
+    assert [d.label for d in det.detect(img)] == ["carton"]
+    # Novel, and the crease cuts it in two, but both halves are of one class: one object.
+    halves = det._pile_split(det._lab(img2), det.blobs(det.foreground(img2))[0])
+    assert len(halves) == 2
+    assert len(det.detect(img2)) == 1
