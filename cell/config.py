@@ -195,6 +195,10 @@ class Recipe:
     suction_dwell_ms: float
     release_ms: float
     speed_scale: float
+    # plausible detected sizes (short edge, long edge) on the belt: a detection outside them is
+    # not this category (two touching objects seen as one, a piece of a pile) and is not picked
+    width_range_mm: tuple[float, float] = (0.0, math.inf)
+    length_range_mm: tuple[float, float] = (0.0, math.inf)
 
 
 @dataclass(frozen=True)
@@ -439,9 +443,21 @@ def _sim(s: Section) -> Sim:
 
 
 # --------------------------------------------------------------------------- recipes
+def _size_range(z: Section, key: str) -> tuple[float, float]:
+    lo_hi = z.getlist(key, (0.0, math.inf), of=float, length=2)
+    if len(lo_hi) != 2:
+        return (0.0, math.inf)
+    lo, hi = float(lo_hi[0]), float(lo_hi[1])
+    if not (0.0 <= lo < hi):
+        z.error(key, f"must be [smallest, largest] in mm with 0 <= smallest < largest, got {[lo, hi]}")
+        return (0.0, math.inf)
+    return (lo, hi)
+
+
 def _recipe(path: Path, s: Section) -> Recipe:
     g = s.getsection("gripper", required=False)
     u = s.getsection("suction", required=False)
+    z = s.getsection("size", required=False)
     r = Recipe(
         category=s.getstr("category"), file=str(path),
         labels=s.getlist("labels", of=str, minlen=1),
@@ -459,6 +475,8 @@ def _recipe(path: Path, s: Section) -> Recipe:
         suction_dwell_ms=u.getfloat("dwell_ms", 200.0, minval=0.0, maxval=5000.0, unit="ms"),
         release_ms=s.getfloat("release_ms", 150.0, minval=0.0, maxval=5000.0, unit="ms"),
         speed_scale=s.getfloat("speed_scale", 1.0, above=0.0, maxval=1.0),
+        width_range_mm=_size_range(z, "width_mm"),
+        length_range_mm=_size_range(z, "length_mm"),
     )
     if not (r.strongest_kpa <= r.target_kpa <= r.weakest_kpa):
         u.error("target_kpa", f"must lie between strongest_kpa {r.strongest_kpa:g} and weakest_kpa {r.weakest_kpa:g}")
@@ -466,6 +484,7 @@ def _recipe(path: Path, s: Section) -> Recipe:
         s.error("labels", "lists a label twice")
     g.finish()
     u.finish()
+    z.finish()
     s.finish()
     return r
 

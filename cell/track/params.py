@@ -79,6 +79,8 @@ class RecipeView:
     suction_dwell_s: float = 0.20
     release_dwell_s: float = 0.15
     pick_height_mm: float = 15.0  # tool point above the belt plane
+    width_range_mm: tuple[float, float] = (0.0, math.inf)  # plausible detected short edge
+    length_range_mm: tuple[float, float] = (0.0, math.inf)  # and long edge
 
     @property
     def dwell_s(self) -> float:
@@ -107,6 +109,8 @@ class RecipeView:
             suction_timeout_s=float(r.suction_timeout_ms) / 1e3,
             close_dwell_s=float(r.close_ms) / 1e3, suction_dwell_s=float(r.suction_dwell_ms) / 1e3,
             release_dwell_s=float(r.release_ms) / 1e3, pick_height_mm=pick_height_mm,
+            width_range_mm=tuple(getattr(r, "width_range_mm", (0.0, math.inf))),
+            length_range_mm=tuple(getattr(r, "length_range_mm", (0.0, math.inf))),
         )
 
 

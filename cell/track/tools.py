@@ -53,8 +53,11 @@ def choose_tool(
     """The tool plan for ``target``, or ``(None, reason)`` when it must not be picked."""
     recipe = book.get(target.label)
     reject = False
-    if recipe is None or target.confidence < params.min_confidence:
-        why = "unknown_label" if recipe is None else "low_confidence"
+    implausible = recipe is not None and not (
+        recipe.width_range_mm[0] <= target.width_mm <= recipe.width_range_mm[1]
+        and recipe.length_range_mm[0] <= target.length_mm <= recipe.length_range_mm[1])
+    if recipe is None or target.confidence < params.min_confidence or implausible:
+        why = "unknown_label" if recipe is None else "implausible_size" if implausible else "low_confidence"
         if params.unknown_action != "reject":
             return None, why
         recipe = _REJECT_RECIPE

@@ -69,6 +69,10 @@ BROKEN = [
     ("recipes/bag.yaml", "target_kpa: -70", "target_kpa: -90", "suction.target_kpa", "must lie between",
      "target_kpa"),
     ("recipes/fruit.yaml", "priority: 3", "priority: 3\ncolour: red", "colour", "unknown option", "colour"),
+    ("recipes/metal_can.yaml", "width_mm: [42, 78]", "width_mm: [78, 42]", "size.width_mm",
+     "0 <= smallest < largest", "size:"),
+    ("recipes/metal_can.yaml", "width_mm: [42, 78]", "width_mm: [42, 78], depth_mm: [1, 2]", "size.depth_mm",
+     "unknown option", "size:"),
 ]
 
 

@@ -27,7 +27,9 @@ def test_tracking_planner_end_to_end(cfg):
     pl = TrackingPlanner(cfg, frame)
     up, down = window_from_frame(frame)
     assert (pl.params.upstream_mm, pl.params.downstream_mm) == pytest.approx((up, down))
-    recipe = next(r for r in cfg.recipes if r.tool == "gripper")
+    # a gripper recipe for which the test detection (60 x 200 mm) is a plausible size
+    recipe = next(r for r in cfg.recipes if r.tool == "gripper" and r.width_range_mm[0] <= 60 <= r.width_range_mm[1]
+                  and r.length_range_mm[0] <= 200 <= r.length_range_mm[1])
     label = sorted(recipe.labels)[0]
     t0 = 1_000_000_000
     v = 104.0

@@ -63,6 +63,19 @@ def test_unknown_low_confidence_and_disabled(bmap, book):
     assert choose_tool(t, book, skip, tg, bmap) == (None, "recipe_disabled")
 
 
+def test_a_detection_of_implausible_size_is_not_picked(bmap, params):
+    # two touching cans seen as one blob are 120 mm wide: not a can, whatever the label says
+    book = recipe_book([RecipeView("can", frozenset({"metal_can"}), width_range_mm=(42.0, 78.0),
+                                   length_range_mm=(85.0, 190.0))])
+    tg = ToolGeometry()
+    assert choose_tool(target(bmap, params, label="metal_can", width=120.0, length=130.0), book, params, tg,
+                       bmap) == (None, "implausible_size")
+    assert choose_tool(target(bmap, params, label="metal_can", width=60.0, length=60.0), book, params, tg,
+                       bmap) == (None, "implausible_size")
+    c, why = choose_tool(target(bmap, params, label="metal_can", width=60.0, length=120.0), book, params, tg, bmap)
+    assert why == "" and c is not None
+
+
 @pytest.mark.parametrize("axis", [-170.0, -95.0, -30.0, 0.0, 12.5, 89.0, 135.0, 179.0])
 @pytest.mark.parametrize("r_now", [-150.0, 0.0, 100.0])
 def test_gripper_yaw_closes_across_the_axis(axis, r_now):
