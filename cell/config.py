@@ -155,6 +155,9 @@ class Policy:
     reject_bin: str
     max_targets: int
     duplicate_mm: float
+    # an object whose class confidence (the vision worker's vote over all its views) is below
+    # this is not picked (skip or reject): a split vote is where wrong bins come from
+    min_confidence: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -408,7 +411,8 @@ def _policy(s: Section) -> Policy:
                unknown=s.getchoice("unknown", ("skip", "reject"), "skip"),
                reject_bin=s.getstr("reject_bin", "", nonempty=False),
                max_targets=s.getint("max_targets", 64, minval=1, maxval=1024),
-               duplicate_mm=s.getfloat("duplicate_mm", 55.0, minval=0.0, maxval=1000.0, unit="mm"))
+               duplicate_mm=s.getfloat("duplicate_mm", 55.0, minval=0.0, maxval=1000.0, unit="mm"),
+               min_confidence=s.getfloat("min_confidence", 0.5, minval=0.0, maxval=1.0))
     if p.unknown == "reject" and not p.reject_bin:
         s.error("reject_bin", "is required when unknown is reject")
     s.finish()

@@ -30,7 +30,8 @@ def params_from_config(cfg: Any, frame: BeltFrame, **overrides: Any) -> TrackPar
     kw: dict[str, Any] = dict(
         upstream_mm=up, downstream_mm=down, duplicate_radius_mm=cfg.policy.duplicate_mm,
         max_targets=cfg.policy.max_targets, unknown_action=cfg.policy.unknown,
-        reject_bin=cfg.policy.reject_bin or "", min_confidence=cfg.vision.min_confidence,
+        reject_bin=cfg.policy.reject_bin or "",
+        min_confidence=max(cfg.vision.min_confidence, cfg.policy.min_confidence),
         approach_height_mm=approach, travel_speed_pct=rb.travel_speed_pct,
         approach_speed_pct=rb.approach_speed_pct,
         stale_ns=int(cfg.devices["encoder"].stale_ms * 1e6) if "encoder" in cfg.devices

@@ -97,3 +97,15 @@ def test_feed_planner_keeps_about_n_targets(cfg):
         if i > 100 and i % 500 == 0:
             seen.append(fp.target_count())
     assert min(seen) >= 45 and max(seen) <= 52
+
+
+def test_policy_min_confidence_gates_picking(cfg):
+    from dataclasses import replace as _replace
+
+    from cell.track.planner import TrackingPlanner
+
+    strict = _replace(cfg, policy=_replace(cfg.policy, min_confidence=0.9),
+                      vision=_replace(cfg.vision, min_confidence=0.3))
+    assert TrackingPlanner(strict, nominal_frame()).params.min_confidence == 0.9
+    loose = _replace(strict, policy=_replace(strict.policy, min_confidence=0.1))
+    assert TrackingPlanner(loose, nominal_frame()).params.min_confidence == 0.3  # the vision floor
