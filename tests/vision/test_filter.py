@@ -146,22 +146,29 @@ def test_flush_sends_pending():
     assert math.isinf(FilterConfig().roi_along_mm[1])
 
 
+def magnified_views(box, nadir, h_mm, x0, y, n=20):
+    """``n`` views of a 60 x 120 mm object moving 10 mm per frame along x, its outline seen
+    ``h_mm`` above the belt: magnified by k = H / (H - h) about the camera's nadir.  Returns
+    the frames and the true centres (footprint) per frame."""
+    k = nadir[2] / (nadir[2] - h_mm)
+    frames, true_pos = [], []
+    for i in range(n):
+        x = x0 + 10 * i
+        true_pos.append((x, y))
+        qx, qy = nadir[0] + k * (x - nadir[0]), nadir[1] + k * (y - nadir[1])
+        frames.append([box(qx, qy, 60 * k, 120 * k)])
+    return frames, true_pos
+
+
 @pytest.mark.parametrize("mode", ["auto", "prior"])
 def test_parallax_from_motion_and_prior(mode):
     # Camera 800 mm above (200, 150); a 60 mm wide can whose outline is seen 48 mm up
     # (the prior's 0.8 × width) appears magnified by k about the nadir.
     N = (200.0, 150.0, 800.0)
-    h = 48.0
-    k = 800.0 / (800.0 - h)
     cfg = FilterConfig(belt_speed_mm_s=100.0, emit="exit", camera_centre_mm=N, parallax=mode)
     f = TargetFilter(cfg, p2p)
-    frames = []
-    true_pos = []
-    for i in range(20):
-        x, y = 60 + 10 * i, 100.0  # true centre (footprint), 50 mm off the nadir across
-        true_pos.append((x, y))
-        qx, qy = N[0] + k * (x - N[0]), N[1] + k * (y - N[1])
-        frames.append([box_at(qx, qy, w_mm=60 * k, l_mm=120 * k)])
+    # true centre (footprint) 50 mm off the nadir across
+    frames, true_pos = magnified_views(lambda x, y, w, ln: box_at(x, y, w_mm=w, l_mm=ln), N, 48.0, 60.0, 100.0)
     out = run(f, frames + [[]] * 20)
     assert len(out) == 1
     d = out[0]
@@ -224,15 +231,9 @@ def test_belt_along_image_v_turned_camera():
         return from_box(u - hl, v - hw, u + hl, v + hw, "metal_can", 0.9, 0)
 
     N = (150.0, -200.0, 800.0)  # nadir at the image centre (u 400, v 300)
-    k = 800.0 / (800.0 - 48.0)
     cfg = FilterConfig(belt_speed_mm_s=100.0, emit="exit", camera_centre_mm=N)
     f = TargetFilter(cfg, p2p_v)
-    frames, true_pos = [], []
-    for i in range(20):
-        x, y = 50 + 10 * i, -150.0
-        true_pos.append((x, y))
-        qx, qy = N[0] + k * (x - N[0]), N[1] + k * (y - N[1])
-        frames.append([box_v(qx, qy, 60 * k, 120 * k)])
+    frames, true_pos = magnified_views(box_v, N, 48.0, 50.0, -150.0)
     out = run(f, frames + [[]] * 20)
     assert len(out) == 1
     d = out[0]
