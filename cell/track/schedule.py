@@ -266,11 +266,15 @@ class InterceptPolicy(_PolicyBase):
             if choice is None:
                 continue
             clear = True
-            if choice.tool == GRIPPER:
+            grip = choice.tool == GRIPPER
+            round_ = grip and t.length_mm <= self.round_ratio * t.width_mm
+            if round_:  # its closing axis may turn, which changes the intercept's yaw
                 choice, clear = self._clear_axis(t, choice, targets)  # type: ignore[arg-type]
             plan = self._intercept(t, choice, now_ns, s_now, v, q, up, down)
             if plan is None:
                 continue
+            if grip and not round_:  # only a feasible plan's fingers are worth checking
+                clear = self._clear_axis(t, choice, targets)[1]  # type: ignore[arg-type]
             if not clear:
                 # a finger would come down on a touching neighbour: pick something else first
                 # (often that neighbour, which frees this one); this one only if nothing else
