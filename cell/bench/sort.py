@@ -8,13 +8,13 @@ and the cell's own count is printed beside it.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
 from typing import Any
 
 from cell.config import Config, load_config
+from cell.jsonout import dumps
 
 def load_scenario(name: str) -> Any:
     """A packaged scenario by name or a scenario file; an unknown name is a named error."""
@@ -122,7 +122,8 @@ def compare_policies(cfg: Config, scenario_name: str, **kw: Any) -> dict[str, An
     of successful picks."""
     runs = {pol: run_sort_bench(cfg, scenario_name, policy=pol, **kw) for pol in ("intercept", "baseline")}
     base = runs["baseline"]["successful"]
-    return {**runs, "ratio": runs["intercept"]["successful"] / base if base else math.inf}
+    # None (JSON null) when the baseline sorted nothing: no ratio, and no Infinity in the JSON
+    return {**runs, "ratio": runs["intercept"]["successful"] / base if base else None}
 
 
 def main(args: argparse.Namespace) -> int:
@@ -131,16 +132,17 @@ def main(args: argparse.Namespace) -> int:
     if args.policy == "both":
         d = compare_policies(cfg, args.scenario, **kw)
         if args.json:
-            print(json.dumps(d, default=float))
+            print(dumps(d, default=float))
         else:
             _print(d["intercept"])
             _print(d["baseline"])
-            print(f"intercept / baseline successful picks: {d['ratio']:.2f}x "
+            ratio = "n/a (the baseline sorted nothing)" if d["ratio"] is None else f"{d['ratio']:.2f}x"
+            print(f"intercept / baseline successful picks: {ratio} "
                   f"({d['intercept']['successful']} / {d['baseline']['successful']}, same scenario, seed and calibration)")
         return 0
     d = run_sort_bench(cfg, args.scenario, policy=args.policy, **kw)
     if args.json:
-        print(json.dumps(d, default=float))
+        print(dumps(d, default=float))
     else:
         _print(d)
     return 0

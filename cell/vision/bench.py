@@ -16,7 +16,6 @@ being processed the new one is dropped (counted), as the worker would drop it.  
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -296,11 +295,6 @@ def format_table(r: dict[str, object]) -> str:
 
 
 def to_json(r: dict[str, object]) -> str:
-    def clean(x: object) -> object:
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        return x
+    from cell.jsonout import dumps
 
-    return json.dumps(clean(r), sort_keys=False)
+    return dumps(r)
