@@ -372,8 +372,7 @@ class PickMachine:
         self._sent_stage = stage
         if spec is None:
             return ()
-        if job.reachable is not None and not job.reachable(spec.x, spec.y, spec.z, spec.r):
-            self._blocked = f"({spec.x:.1f}, {spec.y:.1f}, {spec.z:.1f}, r {spec.r:.1f})"
+        if self._outside(spec.x, spec.y, spec.z, spec.r):
             return ()
         self._last_move = (spec.x, spec.y, spec.z, spec.r)
         self._seq += 1
@@ -448,13 +447,19 @@ class PickMachine:
         target = (round(x, 2), round(y, 2), round(z, 2), round(r, 2))
         if target == self._last_move:
             return ()
-        job = self.job
-        if job is not None and job.reachable is not None and not job.reachable(*target):
-            self._blocked = f"({target[0]:.1f}, {target[1]:.1f}, {target[2]:.1f}, r {target[3]:.1f})"
+        if self._outside(*target):
             return ()
         self._last_move = target
         self._seq += 1
         return (RobotCommand(RobotOp.MOVE, self._seq, *target, speed_pct=max(1.0, min(100.0, speed))),)
+
+    def _outside(self, x: float, y: float, z: float, r: float) -> bool:
+        """True (and the move noted in ``_blocked``) if the job's workspace rule refuses it."""
+        job = self.job
+        if job is None or job.reachable is None or job.reachable(x, y, z, r):
+            return False
+        self._blocked = f"({x:.1f}, {y:.1f}, {z:.1f}, r {r:.1f})"
+        return True
 
     @property
     def seq(self) -> int:
