@@ -216,6 +216,7 @@ class InterceptPolicy(_PolicyBase):
         self.round_ratio = 1.15  # length/width below this: round, any closing axis will do
         self.finger_mm = 8.0  # finger half-thickness plus what a neighbour must leave free
         self.clear_mm = 4.0  # a finger this far outside a neighbour's outline is clear
+        self.blocked_budget = 4  # candidates still tried once one was found finger-blocked
         self.max_candidates = max_candidates  # intercepts solved per call at most
         self.horizon_s = horizon_s  # ignore targets that reach the window later than this
         self.iterations = iterations
@@ -255,8 +256,13 @@ class InterceptPolicy(_PolicyBase):
         ranked.sort()
         q = _xyzr(robot)
         budget = self.max_candidates
-        waiting: PickPlan | None = None
-        blocked: PickPlan | None = None
+        waiting: tuple[Target, ToolChoice] | None = None
+        blocked: tuple[Target, ToolChoice, float] | None = None
+
+        def final(t: Target, choice: ToolChoice) -> PickPlan | None:
+            # the chosen plan only: how late its grasp may still start (a walk along the belt)
+            return self._intercept(t, choice, now_ns, s_now, v, q, up, down, last_start=True)
+
         for _, _, _, t in ranked:
             budget -= 1
             if budget < 0:  # bounded time per call: the rest waits for the next call
@@ -270,7 +276,7 @@ class InterceptPolicy(_PolicyBase):
             round_ = grip and t.length_mm <= self.round_ratio * t.width_mm
             if round_:  # its closing axis may turn, which changes the intercept's yaw
                 choice, clear = self._clear_axis(t, choice, targets)  # type: ignore[arg-type]
-            plan = self._intercept(t, choice, now_ns, s_now, v, q, up, down)
+            plan = self._intercept(t, choice, now_ns, s_now, v, q, up, down, last_start=False)
             if plan is None:
                 continue
             if grip and not round_:  # only a feasible plan's fingers are worth checking
@@ -280,17 +286,18 @@ class InterceptPolicy(_PolicyBase):
                 # (often that neighbour, which frees this one); this one only if nothing else
                 self._reject("finger_blocked")
                 if blocked is None:
-                    blocked = plan
+                    blocked = (t, choice, plan.wait_s)
+                    budget = min(budget, self.blocked_budget)  # bounded: the blocked one waits
                 continue
             if plan.wait_s <= self.max_wait_s:
-                return plan
+                return final(t, choice)
             # a target still upstream of the window would leave the robot idle: take it only
             # if nothing can be picked meanwhile (then it is the pre-positioned next one)
             if waiting is None:
-                waiting = plan
-        if blocked is not None and (waiting is None or blocked.wait_s <= self.max_wait_s):
-            return blocked
-        return waiting
+                waiting = (t, choice)
+        if blocked is not None and (waiting is None or blocked[2] <= self.max_wait_s):
+            return final(*blocked[:2])
+        return None if waiting is None else final(*waiting)
 
     def _clear_axis(self, t: Target, choice: ToolChoice, targets: Iterable[Target]
                     ) -> tuple[ToolChoice, bool]:
@@ -350,8 +357,8 @@ class InterceptPolicy(_PolicyBase):
         return None if plan is None else plan.approach
 
     def _intercept(self, t: Target, choice: ToolChoice, now_ns: int, s_now: float, v: float,
-                   q: tuple[float, float, float, float], up: float, down: float
-                   ) -> PickPlan | None:
+                   q: tuple[float, float, float, float], up: float, down: float, *,
+                   last_start: bool = True) -> PickPlan | None:
         p = self.params
         m = self.map
         mt = self.move_time
@@ -416,7 +423,7 @@ class InterceptPolicy(_PolicyBase):
         reasons = ("wait",) if wait > 0.0 else ()
         plan = self._build(t, choice, now_ns, s_now, v, tau, desc_s, r, (ox, oy, oz),
                            stream=True, halt=False, wait_s=max(wait, 0.0), reasons=reasons)
-        if v > 1e-6:
+        if v > 1e-6 and last_start:
             # how late the grasp may still start: walk on until the flange at the end of the
             # grasp leaves the workspace (a late robot must give up, not command the move)
             te = tau
