@@ -150,8 +150,13 @@ def sample_object(rng: np.random.Generator, oid: int, label: str) -> WasteObject
         yaw=float(rng.uniform(-180.0, 180.0)), seed=int(rng.integers(1 << 30)))
 
 
+IRREGULAR_VERTICES = 14  # outline vertices of a bag, leaf or scrap
+
+
 def footprint(obj: WasteObject, x: float, y: float, n: int = 0) -> np.ndarray:
-    """The object's outline on the belt plane as an (k, 2) polygon around (x, y) (world mm)."""
+    """The object's outline on the belt plane as an (k, 2) polygon around (x, y) (world mm).
+
+    ``n`` is the number of points for smooth outlines (fruit); polygons keep their own."""
     L, W = obj.length / 2, obj.width / 2
     if obj.shape in ("fruit",):
         t = np.linspace(0, 2 * np.pi, n or 32, endpoint=False)
@@ -162,8 +167,10 @@ def footprint(obj: WasteObject, x: float, y: float, n: int = 0) -> np.ndarray:
         pts = np.array([[-L, -W], [0.45 * L, -W], [0.7 * L, -neck], [L, -neck], [L, neck],
                         [0.7 * L, neck], [0.45 * L, W], [-L, W]])
     elif obj.shape in ("bag", "leaf", "scrap"):
+        # The outline's vertices are the object's shape (random radii per vertex), so their
+        # number is fixed: asking for more points must not give another bag.
         rs = np.random.default_rng(obj.seed)
-        k = n or 14
+        k = IRREGULAR_VERTICES
         t = np.linspace(0, 2 * np.pi, k, endpoint=False) + rs.uniform(-0.15, 0.15, k)
         rr = rs.uniform(0.75, 1.05, k) if obj.shape != "leaf" else np.ones(k)
         if obj.shape == "leaf":
@@ -175,3 +182,24 @@ def footprint(obj: WasteObject, x: float, y: float, n: int = 0) -> np.ndarray:
     c, s = math.cos(math.radians(obj.yaw)), math.sin(math.radians(obj.yaw))
     R = np.array([[c, -s], [s, c]])
     return pts @ R.T + np.array([x, y])
+
+
+def centre(obj: WasteObject, x: float, y: float) -> tuple[float, float]:
+    """Where the object is on the belt plane when its reference point is at (x, y).
+
+    Regular shapes are symmetric about their reference point (a bottle's is the centre of
+    its box, neck included).  An irregular outline (a crumpled bag) is not: its reference
+    point is only where its random radii were drawn from, so its position is the area
+    centroid of its outline — the centre of its visible face, where a cup holds it best.
+    """
+    if obj.shape not in ("bag", "leaf", "scrap"):
+        return x, y
+    p = footprint(obj, x, y)
+    q = np.roll(p, -1, axis=0)
+    cross = p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]
+    a = cross.sum() / 2.0
+    if abs(a) < 1e-9:
+        return x, y
+    cx = float(((p[:, 0] + q[:, 0]) * cross).sum() / (6.0 * a))
+    cy = float(((p[:, 1] + q[:, 1]) * cross).sum() / (6.0 * a))
+    return cx, cy

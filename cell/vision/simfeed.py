@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cell.sim.objects import centre, footprint
 from cell.vision.bench import FeedFrame, TruthObject
 from cell.vision.planemap import CameraPlane
 
@@ -69,8 +70,6 @@ class SimFeed:
             if o.state != "belt":
                 continue
             x, y = o.bx + w.travel, o.y
-            from cell.sim.objects import footprint
-
             fp = footprint(o, x, y, 16)
             pts = np.concatenate([np.column_stack([fp, np.full(len(fp), o.base_z)]),
                                   np.column_stack([fp, np.full(len(fp), o.top_z)])])
@@ -83,7 +82,8 @@ class SimFeed:
                         and uv[:, 1].max() > -50 and uv[:, 1].min() < self._h + 50)
             if not near:
                 continue
-            out.append(TruthObject(o.oid, o.label, float(x), float(y), inside, float(o.width),
+            cx, cy = centre(o, x, y)
+            out.append(TruthObject(o.oid, o.label, cx, cy, inside, float(o.width),
                                    float(o.length), edge))
         return tuple(out)
 
