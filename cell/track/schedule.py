@@ -150,16 +150,18 @@ class _PolicyBase:
         self.accel = float(getattr(self.move_time, "a_max", None)
                            or getattr(lim, "a_max", None) or 50000.0)
 
-    def _reject(self, why: str) -> None:
+    def _reject(self, why: str, t: Target | None = None) -> None:
         self.rejects[why] = self.rejects.get(why, 0) + 1
+        if t is not None:
+            t.reason = why  # the table's "passed" record says why it was last passed over
 
     def tick_ok(self, now_ns: int) -> bool:
         return True
 
     def _tool(self, t: Target) -> ToolChoice | None:
         choice, why = choose_tool(t, self.book, self.params, self.tools, self.map)
+        t.reason = why  # "" when it may be picked: a stale reason must not outlive it
         if choice is None:
-            t.reason = why  # so the table's "passed" record says why it was left
             self._reject(why)
         return choice
 
@@ -284,7 +286,7 @@ class InterceptPolicy(_PolicyBase):
             if not clear:
                 # a finger would come down on a touching neighbour: pick something else first
                 # (often that neighbour, which frees this one); this one only if nothing else
-                self._reject("finger_blocked")
+                self._reject("finger_blocked", t)
                 if blocked is None:
                     blocked = (t, choice, plan.wait_s)
                     budget = min(budget, self.blocked_budget)  # bounded: the blocked one waits
@@ -389,7 +391,7 @@ class InterceptPolicy(_PolicyBase):
         wait = 0.0
         if bxn + v * tau < up:  # not in the window yet: pre-position above the entry point
             if v <= 1e-6:
-                self._reject("not_in_window")
+                self._reject("not_in_window", t)
                 return None
             t_enter = (up - bxn) / v
             wait = t_enter - tau
@@ -406,7 +408,7 @@ class InterceptPolicy(_PolicyBase):
         step = max(0.05, (down - bxn - v * (tau + dwell)) / v / 8.0) if v > 1e-6 else 0.0
         while True:
             if bxn + v * (tau + dwell) > down:
-                self._reject("unreachable" if tau > t0 else "out_of_window")
+                self._reject("unreachable" if tau > t0 else "out_of_window", t)
                 return None
             # flange at the meeting point, above it, and where the dwell ends (the lift starts
             # there; it is checked by the approach height already being within reach)
@@ -416,7 +418,7 @@ class InterceptPolicy(_PolicyBase):
                 if ws(xe - ox, ye - oy, ze + h - oz):
                     break
             if v <= 1e-6:
-                self._reject("unreachable")
+                self._reject("unreachable", t)
                 return None
             tau += step
             wait += step

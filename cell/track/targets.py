@@ -229,7 +229,9 @@ class TargetTable:
         if gone:
             for t in gone:
                 self.passed += 1
-                self._remove(t, TargetState.MISSED, "passed", now_ns)
+                # with why the scheduler last passed it over, if it did (low_confidence, …)
+                self._remove(t, TargetState.MISSED,
+                             f"passed:{t.reason}" if t.reason else "passed", now_ns)
 
     def assign(self, tid: int) -> bool:
         t = self._targets.get(tid)
