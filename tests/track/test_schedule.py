@@ -174,6 +174,21 @@ def test_skipped_targets_say_why(bmap, params, book, ws):
     t = place(tab, belt, 1000.0, 0.0, now, label="fruit")  # recipe disabled
     assert InterceptPolicy(params, book, bmap, in_workspace=ws).choose(now, HOME, tab, belt) is None
     assert t.reason == "recipe_disabled"
+    # … and so does its statistics record once it has passed the downstream line
+    later = now + 10_000_000_000
+    belt = belt_until(later)
+    tab.update(later, belt)
+    assert [g.reason for g in tab.drain_gone()] == ["passed:recipe_disabled"]
+
+
+def test_a_reason_does_not_outlive_the_scan_that_found_it(bmap, params, book, ws):
+    now = T0 + 2_000_000_000
+    belt = belt_until(now)
+    tab = TargetTable(params, bmap)
+    t = place(tab, belt, 1000.0, 0.0, now)
+    t.reason = "low_confidence"  # e.g. its first view; its vote has risen since
+    assert InterceptPolicy(params, book, bmap, in_workspace=ws).choose(now, HOME, tab, belt) is not None
+    assert t.reason == ""
 
 
 def test_intercept_move_specs(bmap, params, book, ws):
