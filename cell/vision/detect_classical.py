@@ -68,6 +68,14 @@ class ClassicalConfig:
     pile_split: bool = True
     pile_line: float = 8.0  # black-hat lightness that makes a dark line
     pile_part_solidity: float = 0.75
+    # A round object lying on (or pressed into) others — fruit on a carton — is found in a
+    # novel blob as a circle (Hough, on lightness) and carved out whole: it is on top, so
+    # its outline is all visible, and dark lines cut it badly (its shading is dark at the rim).
+    round_labels: tuple[str, ...] = ("fruit",)
+    round_radius_px: tuple[int, int] = (28, 60)
+    round_edge: float = 150.0  # Canny threshold of the circle's edge
+    round_perfect: float = 0.7  # HOUGH_GRADIENT_ALT circle perfectness, 0 … 1
+    round_inside: float = 0.9  # fraction of the circle that must lie in the blob
     k: int = 7
     model: str = ""  # learnt feature model (.npz); "" = the shipped one, "none" = no model
     centroid_labels: tuple[str, ...] = ("bag",)  # centre = area centroid, not box centre
@@ -443,7 +451,7 @@ class ClassicalDetector:
             cid, conf, dist = self.classify_d(self.features(frame_bgr, lab, c, self._bg_full))
             # (At the frame edge every blob is unlike a whole object: partial, not a pile.)
             if dist > novel and not self._touches(c, lab.shape[1], lab.shape[0]):
-                parts = self._pile_split(lab, c)
+                parts = self._carve_round(frame_bgr, lab, c) or self._pile_split(lab, c)
                 if len(parts) > 1:
                     cls = [self.classify_d(self.features(frame_bgr, lab, p, self._bg_full))
                            for p in parts]
@@ -464,6 +472,51 @@ class ClassicalDetector:
                             continue
             out.append((c, cid, conf))
         return out
+
+    def _carve_round(self, frame_bgr: np.ndarray, lab: np.ndarray, c: np.ndarray
+                     ) -> list[np.ndarray]:
+        """A recognised round object in a novel blob and what is left of the blob around
+        it: ``[circle, *rest]``, or ``[]`` when there is none."""
+        cfg = self.cfg
+        if not cfg.round_labels:
+            return []
+        x, y, w, h = cv2.boundingRect(c)
+        m = np.zeros((h, w), np.uint8)
+        cv2.drawContours(m, [c], -1, 255, -1, offset=(-x, -y))
+        L = cv2.GaussianBlur(lab[y:y + h, x:x + w, 0], (5, 5), 1.2)
+        r0, r1 = cfg.round_radius_px
+        found = cv2.HoughCircles(L, cv2.HOUGH_GRADIENT_ALT, 1.5, float(r0), param1=cfg.round_edge,
+                                 param2=cfg.round_perfect, minRadius=r0, maxRadius=r1)
+        if found is None:
+            return []
+        for cx, cy, r in found[0][:3]:
+            disk = np.zeros((h, w), np.uint8)
+            cv2.circle(disk, (int(round(cx)), int(round(cy))), int(round(r)), 255, -1)
+            area = cv2.countNonZero(disk)
+            if not area or cv2.countNonZero(cv2.bitwise_and(disk, m)) < cfg.round_inside * area:
+                continue
+            circle = cv2.findContours(disk, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)[0]
+            if not circle:
+                continue
+            top = circle[0] + np.array([x, y], np.int32)
+            cid, _, d = self.classify_d(self.features(frame_bgr, lab, top, self._bg_full))
+            if self.names[cid] not in cfg.round_labels or d > cfg.novel_dist:
+                continue
+            # the rest of the blob, less a rim for the round object's soft edge and shadow
+            rest = cv2.bitwise_and(m, cv2.bitwise_not(cv2.dilate(disk, self._k_close, iterations=2)))
+            rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, self._k_close)
+            cs, _ = cv2.findContours(rest, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            others = [p + np.array([x, y], np.int32) for p in cs
+                      if cv2.contourArea(p) >= cfg.split_min_part_px
+                      and min(cv2.minAreaRect(p)[1]) >= cfg.split_min_width_px]
+            if others:
+                # what lies under it may be a pile itself (fruit on a carton on a bag)
+                out = [top]
+                for p in others:
+                    _, _, dp = self.classify_d(self.features(frame_bgr, lab, p, self._bg_full))
+                    out += self._pile_split(lab, p) if dp > cfg.novel_dist else [p]
+                return out
+        return []
 
     def _pile_split(self, lab: np.ndarray, c: np.ndarray) -> list[np.ndarray]:
         """Objects lying on each other → one contour each, cut along the dark lines inside

@@ -179,3 +179,31 @@ def test_one_object_cut_by_its_own_crease_stays_whole():
     halves = det._pile_split(det._lab(img2), det.blobs(det.foreground(img2))[0])
     assert len(halves) == 2
     assert len(det.detect(img2)) == 1
+
+
+def _shaded_fruit(img, c, r=45):
+    """A fruit as the simulator draws one: a shaded sphere, no outline of its own."""
+    yy, xx = np.mgrid[: img.shape[0], : img.shape[1]]
+    rr = ((xx - c[0]) ** 2 + (yy - c[1]) ** 2) / float(r * r)
+    inside = rr < 1.0
+    shade = 0.55 + 0.45 * np.sqrt(np.clip(1.0 - rr, 0.0, 1.0))
+    img[inside] = (np.array([40, 200, 230]) * shade[inside, None]).astype(np.uint8)
+
+
+def test_a_round_object_on_a_pile_is_carved_out_whole():
+    det = _pile_model()
+    X, Y = list(det.X * det.sd + det.mu), [det.names[i] for i in det.y]
+    for i in range(8):  # the model also knows shaded fruit on their own
+        img = belt(seed=20 + i)
+        _shaded_fruit(img, (600, 200 + 20 * i), 42 + i)
+        for c, f in det.extract(img):
+            X.append(f)
+            Y.append("fruit")
+    det.fit(np.array(X), Y)
+    img = belt(seed=52)
+    _carton(img, (350, 300), 20.0)
+    _shaded_fruit(img, (430, 250), 45)
+    got = sorted((d.label, round(d.cx), round(d.cy), round(d.width_px)) for d in det.detect(img))
+    assert [g[0] for g in got] == ["carton", "fruit"], got
+    assert got[1][1:3] == pytest.approx((430, 250), abs=3)
+    assert got[1][3] == pytest.approx(90, abs=6)  # the whole fruit, not the piece a line cut
