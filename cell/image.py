@@ -98,6 +98,10 @@ class Detection:
     width_mm: float  # short edge
     length_mm: float  # long edge
     track_id: int = 0  # vision-side identity across frames (0 = none)
+    # How far above the belt the object lies, on something else (a fruit on a carton): the
+    # outline's measured height (parallax from motion) above what its class has on the
+    # belt.  0 = on the belt, or not measured.
+    raised_mm: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)

@@ -184,6 +184,9 @@ class ToolGeometry:
     # tool = flange + R(r + rotation)·offset (how cell/sim/grasp.py applies it today).
     offset_in_tool_frame: bool = False
     r_limit_deg: float = 180.0  # flange yaw range the scheduler may command
+    # Fingertips over an object that lies on another stay this far above the one under it
+    # (the vision's height for it is good to about ±8 mm).
+    support_clearance_mm: float = 10.0
 
     @classmethod
     def from_config(cls, tools: Any, r_limit_deg: float = 180.0) -> "ToolGeometry":

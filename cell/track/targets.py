@@ -48,6 +48,7 @@ class Target:
     state: TargetState = TargetState.NEW
     reason: str = ""
     votes: dict[str, float] = field(default_factory=dict)
+    raised_mm: float = 0.0  # lies this far above the belt, on another object (vision)
 
     def bx(self, s_now: float) -> float:
         return self.bx0 + s_now
@@ -169,6 +170,7 @@ class TargetTable:
                 angle_b=math.radians(d.angle_deg) - theta, width_mm=d.width_mm,
                 length_mm=d.length_mm, t_first_ns=d.t_exposure_ns, t_last_ns=d.t_exposure_ns,
                 s_exposure=s_e, board_x=d.x_mm, board_y=d.y_mm, track_id=d.track_id,
+                raised_mm=d.raised_mm,
             )
             t.votes[d.label] = d.confidence
             if self.params.min_hits <= 1:
@@ -199,6 +201,7 @@ class TargetTable:
             t.width_mm, t.length_mm = d.width_mm, d.length_mm
             t.s_exposure = s_e
             t.board_x, t.board_y = d.x_mm, d.y_mm
+            t.raised_mm = d.raised_mm
 
     def _make_room(self, belt: BeltTracker, now_ns: int) -> bool:
         # drop the farthest-downstream target that no pick is working on

@@ -67,6 +67,11 @@ def choose_tool(
     tool = SUCTION if recipe.tool == SUCTION else GRIPPER
     axis: float | None = None
     opening = tools.max_opening_mm
+    # The recipe's height is above what the object lies on: on another object, the fingers
+    # close above that one, not into it.  (The cup searches down to the first surface.)
+    height = recipe.pick_height_mm
+    if tool == GRIPPER and target.raised_mm > 0.0:
+        height += target.raised_mm + tools.support_clearance_mm
     if tool == GRIPPER:
         width = target.width_mm
         if not width > 0.0 or width >= tools.max_opening_mm:
@@ -84,7 +89,7 @@ def choose_tool(
         suction_strongest_kpa=recipe.suction_strongest_kpa,
         suction_timeout_s=recipe.suction_timeout_s, dwell_s=recipe.dwell_s,
         release_s=recipe.release_dwell_s, grasp_axis_deg=axis,
-        pick_height_mm=recipe.pick_height_mm,
+        pick_height_mm=height,
     ), ""
 
 

@@ -68,6 +68,9 @@ class FilterConfig:
     # jitter averages out.  0 = the best view's own centre.
     fit_min_views: int = 4
     max_height_mm: float = 150.0  # taller outlines are not believed
+    # An outline measured this much higher than its class's prior lies on something else
+    # (reported as the detection's ``raised_mm``); below, prior scatter (a tall carton).
+    raised_min_mm: float = 20.0
     # Outline height above the belt per label: a × width + b (mm); "*" for the rest.
     height_prior: tuple[tuple[str, float, float], ...] = (
         ("plastic_bottle", 0.8, 0.0), ("glass_bottle", 0.8, 0.0), ("metal_can", 0.8, 0.0),
@@ -331,16 +334,21 @@ class TargetFilter:
             keep = new
         return float(coef[0, 0]), float(coef[0, 1])
 
-    def prior_height(self, label: str, width_mm: float) -> float:
-        """Outline height for a label from its apparent width (solved for the parallax)."""
-        cam = self.cfg.camera_centre_mm
-        H = cam[2] if cam else math.inf
+    def _prior(self, label: str) -> tuple[float, float]:
+        """(a, b) of the label's outline height prior, a × true width + b."""
         a, b = 0.0, 0.0
         for lab, aa, bb in self.cfg.height_prior:
             if lab == label or lab == "*":
                 a, b = aa, bb
                 if lab == label:
                     break
+        return a, b
+
+    def prior_height(self, label: str, width_mm: float) -> float:
+        """Outline height for a label from its apparent width (solved for the parallax)."""
+        cam = self.cfg.camera_centre_mm
+        H = cam[2] if cam else math.inf
+        a, b = self._prior(label)
         # h = a·w_true + b with w_true = w·(H − h)/H  →  h = (a·w + b) / (1 + a·w/H)
         return (a * width_mm + b) / (1.0 + a * width_mm / H)
 
@@ -371,8 +379,13 @@ class TargetFilter:
         x, y, w, ln = b.x, b.y, b.width_mm, b.length_mm
         if self.cfg.fit_min_views and len(tr.ts) >= self.cfg.fit_min_views:
             x, y = self._fit_at(tr, b.t_ns * 1e-9)
-        k, _ = self.parallax_k(tr, label)
+        k, how = self.parallax_k(tr, label)
         cam = self.cfg.camera_centre_mm
+        raised = 0.0
+        if how == "motion" and cam is not None:
+            pa, pb = self._prior(label)  # at its measured (true) width: w / k
+            raised = cam[2] * (1.0 - 1.0 / k) - (pa * w / k + pb)
+            raised = raised if raised >= self.cfg.raised_min_mm else 0.0
         if cam is not None and k != 1.0:
             # The outline was seen magnified by k about the nadir: shrink it back.
             x = cam[0] + (x - cam[0]) / k
@@ -390,4 +403,5 @@ class TargetFilter:
             width_mm=w,
             length_mm=ln,
             track_id=tr.tid,
+            raised_mm=raised,
         )

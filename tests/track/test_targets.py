@@ -132,3 +132,16 @@ def test_table_is_bounded_and_drops_farthest_downstream(bmap):
     tab.add_detections([det(T0 + 4_500_000_000, 0.0, 0.0)], belt, T0)
     assert len(tab) == 4 and first not in tab and tab.dropped_full == 1
     assert tab.drain_gone()[0].reason == "table_full"
+
+
+def test_a_target_keeps_the_height_of_what_it_lies_on(bmap, params):
+    import dataclasses
+
+    belt = run_belt(V, T0, seconds=2.0)
+    tab = TargetTable(params, bmap)
+    tab.add_detections([dataclasses.replace(det(T0, 30.0, -20.0, conf=0.8), raised_mm=40.0)], belt, T0)
+    (t,) = tab.values()
+    assert t.raised_mm == 40.0
+    # a better view replaces the geometry, its height with it
+    tab.add_detections([det(T0 + 1, 30.0, -20.0, conf=0.95)], belt, T0 + 1)
+    assert t.raised_mm == 0.0 and t.hits == 2

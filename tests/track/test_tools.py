@@ -133,3 +133,19 @@ def test_offset_in_tool_frame_option():
     r = suction_yaw(380.0, 0.0, -950.0, 180.0, tg, in_workspace=lambda x, y, z: False)
     fx, fy, _, _ = flange_for("suction", 380.0, 0.0, -950.0, r, tg)
     assert math.hypot(fx, fy) == pytest.approx(380.0 - 157.0)
+
+
+def test_fingers_close_above_what_an_object_lies_on(bmap, params, book):
+    tg = ToolGeometry(support_clearance_mm=10.0)
+    on_belt = target(bmap, params)
+    c0, _ = choose_tool(on_belt, book, params, tg, bmap)
+    raised = target(bmap, params)
+    raised.raised_mm = 45.0  # a fruit on a carton, say
+    c, _ = choose_tool(raised, book, params, tg, bmap)
+    assert c.pick_height_mm == pytest.approx(c0.pick_height_mm + 45.0 + 10.0)
+    # the cup searches down to the first surface anyway: its height stays
+    bag = target(bmap, params, label="bag", width=120.0)
+    s0, _ = choose_tool(bag, book, params, tg, bmap)
+    bag.raised_mm = 45.0
+    s1, _ = choose_tool(bag, book, params, tg, bmap)
+    assert s1.tool == "suction" and s1.pick_height_mm == s0.pick_height_mm

@@ -181,6 +181,21 @@ def test_parallax_from_motion_and_prior(mode):
     assert abs(d0.y_mm - 100.0) > 2.5
 
 
+@pytest.mark.parametrize("h_mm, raised", [(48.0, 0.0), (52.0, 0.0), (90.0, 42.0)])
+def test_an_object_lying_on_another_says_how_high(h_mm, raised):
+    # The can's prior outline height is 48 mm (0.8 x 60): seen at 90 mm, it lies on
+    # something 42 mm tall; a few mm above its prior is scatter, not a support.
+    N = (200.0, 150.0, 800.0)
+    cfg = FilterConfig(belt_speed_mm_s=100.0, emit="exit", camera_centre_mm=N)
+    frames, _ = magnified_views(lambda x, y, w, ln: box_at(x, y, w_mm=w, l_mm=ln), N, h_mm, 60.0, 100.0)
+    (d,) = run(TargetFilter(cfg, p2p), frames + [[]] * 20)
+    assert d.raised_mm == pytest.approx(raised, abs=1.0)
+    # a height from the prior alone says nothing about a support
+    (d,) = run(TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit", camera_centre_mm=N,
+                                         parallax="prior"), p2p), frames + [[]] * 20)
+    assert d.raised_mm == 0.0
+
+
 def test_a_fragment_of_a_known_object_starts_no_new_one():
     """A cut through a cluster at the frame edge leaves a piece of an object whose centre is
     beyond the merge gate but inside the object's outline: not a second object."""
