@@ -108,6 +108,10 @@ class PickTuning:
     # the bin move starts (blending into the lift) once the tool is this close below travel
     # height: the object has cleared its neighbours, and the path to the bins only climbs
     lift_clear_mm: float = 25.0
+    # … and once it has risen this far from where it was held: a tall object (a 75 mm carton
+    # under the cup) held near travel height would otherwise be dragged sideways over the belt
+    # before it is off it.  The lift goes at least this high above the grasp.
+    lift_min_mm: float = 40.0
     open_tol_mm: float = 1.0  # fingers this close to the grasp opening count as open
     yaw_tol_deg: float = 0.3  # flange yaw this close to the job's counts as there
 
@@ -192,6 +196,7 @@ class PickMachine:
         self._halt_at_ns = 0
         self._search_ns = 0  # when the suction search started (0: not searching)
         self._hold_z: float | None = None  # flange z where the search found the surface
+        self._lift_z = 0.0  # flange z the lift goes to (see _lift_height)
         self._grasp_xyz = (math.nan, math.nan, math.nan)
         self._gripper = GripperOut(GripperMode.OPEN, job.opening_mm, 0.0) if job.tool == "gripper" \
             else GripperOut(GripperMode.OPEN, 130.0, 0.0)
@@ -297,11 +302,13 @@ class PickMachine:
                                       f"fingers closed to {inp.gripper.position_mm:.1f} mm: nothing between them")
                 return self._fail(now_ns, PickResult.NO_VACUUM, f"vacuum lost: {inp.vacuum.pressure_kpa:.1f} kPa")
             self._enter("held", now_ns)
-            return self._move(rb.x, rb.y, job.travel_z, job.yaw_deg, travel)
+            self._lift_z = self._lift_height(rb.x, rb.y, rb.z)
+            return self._move(rb.x, rb.y, self._lift_z, job.yaw_deg, travel)
         if st is PickState.LIFT:
+            lz = self._lift_z
             cmds = self._move(self._last_move[0] if self._last_move else rb.x,
-                              self._last_move[1] if self._last_move else rb.y, job.travel_z, job.yaw_deg, travel)
-            if rb.z >= job.travel_z - t.lift_clear_mm and now_ns - self.entered_ns >= t.lift_check_ms * 1e6:
+                              self._last_move[1] if self._last_move else rb.y, lz, job.yaw_deg, travel)
+            if rb.z >= lz - t.lift_clear_mm and now_ns - self.entered_ns >= t.lift_check_ms * 1e6:
                 if not self._holding(inp):
                     return self._fail(now_ns, PickResult.DROPPED, "object lost during the lift")
                 self._enter("lifted", now_ns)
@@ -331,6 +338,16 @@ class PickMachine:
                 self._finish(now_ns, *self.failure)
             return cmds
         return ()
+
+    def _lift_height(self, x: float, y: float, z_held: float) -> float:
+        """Flange z the lift goes to: travel height, or ``lift_min_mm`` above where the
+        object was held if that is higher (and reachable)."""
+        job = self.job
+        assert job is not None
+        z = max(job.travel_z, z_held + self.tuning.lift_min_mm)
+        if z > job.travel_z and job.reachable is not None and not job.reachable(x, y, z, job.yaw_deg):
+            return job.travel_z
+        return z
 
     def _search(self, inp: InputImage, now_ns: int) -> tuple[RobotCommand, ...]:
         """Suction descent by vacuum sensing (see ``PickJob.search_z``)."""

@@ -177,3 +177,26 @@ def test_recipe_reload_waits_for_the_pick_boundary(cfg) -> None:
     ctl, planner, _ = run(cfg, [job()], hook=hook)
     assert seen["busy_old"]  # not applied in the middle of the pick
     assert ctl.recipes is new and ctl.pending_recipes is None and planner.recipes is new
+
+
+def test_a_tall_object_is_lifted_clear_before_it_moves_sideways(cfg) -> None:
+    # held 10 mm below travel height (a 75 mm carton under the cup): lifting "to travel height"
+    # would drag it along the belt; the lift rises lift_min_mm above the grasp first
+    at_place: list[float] = []
+
+    def hook(i, now, inp, ctl):  # noqa: ANN001
+        if ctl.pick.state == "place" and not at_place:
+            at_place.append(inp.robot.z)
+        return inp
+
+    sent: list = []
+    ctl, planner, _ = run(cfg, [job(grasp_z=-890.0)], hook=hook, sent=sent)
+    assert [o.result for o in planner.outcomes] == [PickResult.OK]
+    # the lift itself (over the grasp, not the bin move) goes 40 mm above the grasp …
+    assert max(c.z for c in sent if c.op.name == "MOVE" and c.x > -200.0) == -850.0
+    # … and the bin move starts once it is 25 mm below that: 15 mm above the grasp
+    assert at_place and at_place[0] >= -876.0
+    # an ordinary pick still lifts to travel height only
+    sent = []
+    run(cfg, [job()], sent=sent)
+    assert max(c.z for c in sent if c.op.name == "MOVE" and c.x > -200.0) == -880.0
