@@ -8,7 +8,8 @@ Blobs are cleaned by morphology; blobs much less solid than their hull (touching
 objects) are cut between two deep convexity defects.  A blob unlike every learnt example
 (objects lying on each other) is cut along the dark lines inside it — outlines and the
 contact shadow of the object on top — by a watershed, and kept cut if the parts are
-recognised objects of different classes.  The belt model compares each pixel with the
+recognised objects of different classes; a round object on top of such a pile (fruit on a
+carton) is first looked for as a circle and carved out whole.  The belt model compares each pixel with the
 belt's local colour range, so sharp static edges beside the belt (rails) stay belt.
 
 Classification: a k-nearest-neighbour vote over standardised features (saturation-weighted
