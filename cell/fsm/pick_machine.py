@@ -104,6 +104,9 @@ class PickTuning:
     grasp_tol_mm: float = 2.0
     state_timeout_ms: float = 4000.0
     empty_below_mm: float = 8.0  # finger opening below this = nothing between the fingers
+    # once held, fingers this much narrower than at the grasp = the object came out (a slipping
+    # object leaves the fingers closing on through the empty range only slowly)
+    slip_mm: float = 3.0
     lift_check_ms: float = 60.0  # the lift runs this long before "still held" is judged
     # the bin move starts (blending into the lift) once the tool is this close below travel
     # height: the object has cleared its neighbours, and the path to the bins only climbs
@@ -197,6 +200,7 @@ class PickMachine:
         self._search_ns = 0  # when the suction search started (0: not searching)
         self._hold_z: float | None = None  # flange z where the search found the surface
         self._lift_z = 0.0  # flange z the lift goes to (see _lift_height)
+        self._held_mm = 0.0  # finger opening when the grasp was verified
         self._grasp_xyz = (math.nan, math.nan, math.nan)
         self._gripper = GripperOut(GripperMode.OPEN, job.opening_mm, 0.0) if job.tool == "gripper" \
             else GripperOut(GripperMode.OPEN, 130.0, 0.0)
@@ -302,6 +306,7 @@ class PickMachine:
                                       f"fingers closed to {inp.gripper.position_mm:.1f} mm: nothing between them")
                 return self._fail(now_ns, PickResult.NO_VACUUM, f"vacuum lost: {inp.vacuum.pressure_kpa:.1f} kPa")
             self._enter("held", now_ns)
+            self._held_mm = inp.gripper.position_mm
             self._lift_z = self._lift_height(rb.x, rb.y, rb.z)
             return self._move(rb.x, rb.y, self._lift_z, job.yaw_deg, travel)
         if st is PickState.LIFT:
@@ -450,7 +455,8 @@ class PickMachine:
         job = self.job
         assert job is not None
         if job.tool == "gripper":
-            return inp.gripper.position_mm > self.tuning.empty_below_mm
+            pos = inp.gripper.position_mm
+            return pos > self.tuning.empty_below_mm and pos >= self._held_mm - self.tuning.slip_mm
         return inp.vacuum.pressure_kpa <= job.weakest_kpa
 
     def _enter(self, trigger: str, now_ns: int) -> None:

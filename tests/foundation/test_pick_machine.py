@@ -200,3 +200,21 @@ def test_a_tall_object_is_lifted_clear_before_it_moves_sideways(cfg) -> None:
     sent = []
     run(cfg, [job()], sent=sent)
     assert max(c.z for c in sent if c.op.name == "MOVE" and c.x > -200.0) == -880.0
+
+
+def test_an_object_slipping_out_is_noticed_while_the_fingers_still_close(cfg) -> None:
+    # the object leaves the fingers as the lift starts; they close on at 200 mm/s and are
+    # still far above "empty" when the lift is judged — narrower than at the grasp is enough
+    start: list[int] = []
+
+    def hook(i, now, inp, ctl):  # noqa: ANN001
+        if ctl.pick.current is PickState.LIFT:
+            if not start:
+                start.append(now)
+            closed = inp.gripper.position_mm - 200.0 * (now - start[0]) / 1e9
+            return replace(inp, gripper=replace(inp.gripper, position_mm=max(closed, 0.3), moving=True))
+        return inp
+
+    _, planner, _ = run(cfg, [job()], hook=hook)
+    o = planner.outcomes[0]
+    assert o.result is PickResult.DROPPED and "lift" in o.reason
