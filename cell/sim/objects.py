@@ -150,6 +150,7 @@ def sample_object(rng: np.random.Generator, oid: int, label: str) -> WasteObject
         yaw=float(rng.uniform(-180.0, 180.0)), seed=int(rng.integers(1 << 30)))
 
 
+IRREGULAR_SHAPES = ("bag", "leaf", "scrap")  # random outlines, not symmetric about their centre
 IRREGULAR_VERTICES = 14  # outline vertices of a bag, leaf or scrap
 
 
@@ -166,7 +167,7 @@ def footprint(obj: WasteObject, x: float, y: float, n: int = 0) -> np.ndarray:
         neck = 0.22 * obj.width
         pts = np.array([[-L, -W], [0.45 * L, -W], [0.7 * L, -neck], [L, -neck], [L, neck],
                         [0.7 * L, neck], [0.45 * L, W], [-L, W]])
-    elif obj.shape in ("bag", "leaf", "scrap"):
+    elif obj.shape in IRREGULAR_SHAPES:
         # The outline's vertices are the object's shape (random radii per vertex), so their
         # number is fixed: asking for more points must not give another bag.
         rs = np.random.default_rng(obj.seed)
@@ -192,7 +193,7 @@ def centre(obj: WasteObject, x: float, y: float) -> tuple[float, float]:
     point is only where its random radii were drawn from, so its position is the area
     centroid of its outline — the centre of its visible face, where a cup holds it best.
     """
-    if obj.shape not in ("bag", "leaf", "scrap"):
+    if obj.shape not in IRREGULAR_SHAPES:
         return x, y
     p = footprint(obj, x, y)
     q = np.roll(p, -1, axis=0)

@@ -67,12 +67,13 @@ def choose_tool(
     tool = SUCTION if recipe.tool == SUCTION else GRIPPER
     axis: float | None = None
     opening = tools.max_opening_mm
-    # The recipe's height is above what the object lies on: on another object, the fingers
-    # close above that one, not into it.  (The cup searches down to the first surface.)
     height = recipe.pick_height_mm
-    if tool == GRIPPER and target.raised_mm > 0.0:
-        height += target.raised_mm + tools.support_clearance_mm
     if tool == GRIPPER:
+        # The recipe's height is above what the object lies on: on another object, the
+        # fingers close above that one, not into it.  (The cup searches down to the first
+        # surface anyway.)
+        if target.raised_mm > 0.0:
+            height += target.raised_mm + tools.support_clearance_mm
         width = target.width_mm
         if not width > 0.0 or width >= tools.max_opening_mm:
             return None, "too_wide"
