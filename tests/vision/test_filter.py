@@ -160,6 +160,16 @@ def magnified_views(box, nadir, h_mm, x0, y, n=20):
     return frames, true_pos
 
 
+def the_object_where_it_is(out, true_pos):
+    """The one object of ``magnified_views``, at its footprint centre and true size."""
+    assert len(out) == 1
+    d = out[0]
+    i = d.t_exposure_ns // DT - 1
+    assert (d.x_mm, d.y_mm) == pytest.approx(true_pos[i], abs=0.3)
+    assert (d.width_mm, d.length_mm) == pytest.approx((60.0, 120.0), abs=0.3)
+    return d
+
+
 @pytest.mark.parametrize("mode", ["auto", "prior"])
 def test_parallax_from_motion_and_prior(mode):
     # Camera 800 mm above (200, 150); a 60 mm wide can whose outline is seen 48 mm up
@@ -169,12 +179,7 @@ def test_parallax_from_motion_and_prior(mode):
     f = TargetFilter(cfg, p2p)
     # true centre (footprint) 50 mm off the nadir across
     frames, true_pos = magnified_views(lambda x, y, w, ln: box_at(x, y, w_mm=w, l_mm=ln), N, 48.0, 60.0, 100.0)
-    out = run(f, frames + [[]] * 20)
-    assert len(out) == 1
-    d = out[0]
-    i = d.t_exposure_ns // DT - 1
-    assert (d.x_mm, d.y_mm) == pytest.approx(true_pos[i], abs=0.3)
-    assert (d.width_mm, d.length_mm) == pytest.approx((60.0, 120.0), abs=0.3)
+    d = the_object_where_it_is(run(f, frames + [[]] * 20), true_pos)
     # Without the camera centre the outline's apparent position is off by several mm.
     f0 = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, emit="exit"), p2p)
     d0 = run(f0, frames + [[]] * 20)[0]
@@ -249,10 +254,5 @@ def test_belt_along_image_v_turned_camera():
     cfg = FilterConfig(belt_speed_mm_s=100.0, emit="exit", camera_centre_mm=N)
     f = TargetFilter(cfg, p2p_v)
     frames, true_pos = magnified_views(box_v, N, 48.0, 50.0, -150.0)
-    out = run(f, frames + [[]] * 20)
-    assert len(out) == 1
-    d = out[0]
-    i = d.t_exposure_ns // DT - 1
-    assert (d.x_mm, d.y_mm) == pytest.approx(true_pos[i], abs=0.3)
-    assert (d.width_mm, d.length_mm) == pytest.approx((60.0, 120.0), abs=0.3)
+    d = the_object_where_it_is(run(f, frames + [[]] * 20), true_pos)
     assert d.angle_deg == pytest.approx(0.0, abs=0.5)  # grasp axis along the belt
