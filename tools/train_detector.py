@@ -14,10 +14,14 @@ offline; the cell at run time needs only the model files (and onnxruntime).
 from __future__ import annotations
 
 import argparse
+import io
 import math
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import BinaryIO, Callable
 
 import numpy as np
 
@@ -29,6 +33,24 @@ from cell.vision.cli import make_feed  # noqa: E402
 
 MODELS = ROOT / "cell" / "vision" / "models"
 BACKGROUND = "distractor"  # the classical detector's learnt "not a target" class
+
+
+def write_atomic(path: Path, write: Callable[[BinaryIO], object]) -> None:
+    """``write`` the file through a temp file beside it (fsync, rename): a shipped model or a
+    checkpoint is never left half written by a crash or a full disk."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
 
 # -- classical ---------------------------------------------------------------------------------
@@ -130,8 +152,7 @@ def train_classical(args: argparse.Namespace) -> int:
     det = ClassicalDetector(ClassicalConfig(model="none"))
     det.fit(np.array(X), Y)
     out = Path(args.out or MODELS / "classical-sim.npz")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    det.save(out)
+    write_atomic(out, det.save)
     print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB, {len(Y)} samples)")
     return 0
 
@@ -317,6 +338,20 @@ def train_yolo(args: argparse.Namespace) -> int:
     torch.manual_seed(0)
     t_start = time.monotonic()
     size, nc = args.size, len(YOLO_LABELS)
+    model = build_model(nc)
+    if args.resume:  # checked before the frames are rendered (that takes a while)
+        try:
+            model.load_state_dict(torch.load(args.resume, map_location="cpu"))
+        except FileNotFoundError:
+            print(f"--resume {args.resume}: no such file (a run writes its checkpoint to "
+                  "var/<model>.pt)", file=sys.stderr)
+            return 2
+        except Exception as e:  # noqa: BLE001 - torch raises several kinds for a wrong file
+            why = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            print(f"--resume {args.resume}: not a checkpoint of this network ({why}); "
+                  "resume from a var/<model>.pt this tool wrote", file=sys.stderr)
+            return 2
+        print(f"resumed from {args.resume}", flush=True)
     print("rendering training frames …", flush=True)
     imgs, targets = render_set(args.scenario, args.frames, size)
     g = size // 8
@@ -327,10 +362,6 @@ def train_yolo(args: argparse.Namespace) -> int:
     X = torch.from_numpy(imgs[..., ::-1].copy()).permute(0, 3, 1, 2).contiguous()  # RGB uint8
     print(f"{len(X)} frames, {int(pos_t.sum())} positive cells, "
           f"{time.monotonic() - t_start:.0f} s", flush=True)
-    model = build_model(nc)
-    if args.resume:
-        model.load_state_dict(torch.load(args.resume, map_location="cpu"))
-        print(f"resumed from {args.resume}", flush=True)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=1e-4)
     budget = args.minutes * 60.0 - (time.monotonic() - t_start) - 60.0
     bs = 16
@@ -389,22 +420,21 @@ def train_yolo(args: argparse.Namespace) -> int:
     model.eval()
     model.decode = True
     out = Path(args.out or MODELS / "sim-yolo.onnx")
-    out.parent.mkdir(parents=True, exist_ok=True)
     # The weights, to continue training later (not shipped: the cell needs only the ONNX).
     ckpt = ROOT / "var" / (out.stem + ".pt")
-    ckpt.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(model.state_dict(), ckpt)
+    write_atomic(ckpt, lambda f: torch.save(model.state_dict(), f))
     print(f"checkpoint {ckpt} (--resume it to train on)")
-    torch.onnx.export(model, (torch.zeros(1, 3, size, size),), str(out), dynamo=False,
+    buf = io.BytesIO()
+    torch.onnx.export(model, (torch.zeros(1, 3, size, size),), buf, dynamo=False,
                       input_names=["images"], output_names=["output0"], opset_version=17)
     import onnx
 
-    m = onnx.load(str(out))
+    m = onnx.load_from_string(buf.getvalue())
     for k, v in (("names", repr(dict(enumerate(YOLO_LABELS)))), ("stride", "8"),
                  ("imgsz", f"[{size}, {size}]"), ("description", "cell tiny YOLOv8-layout, sim")):
         prop = m.metadata_props.add()
         prop.key, prop.value = k, v
-    onnx.save(m, str(out))
+    write_atomic(out, lambda f: f.write(m.SerializeToString()))
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) after {step} steps, "
           f"{(time.monotonic() - t_start) / 60:.1f} min")
     return 0

@@ -25,6 +25,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import cv2
 import numpy as np
@@ -127,7 +128,8 @@ class ClassicalDetector:
         self.names = tuple(names)
         self.y = np.array([names.index(n) for n in lab], np.int64)
 
-    def save(self, path: str | os.PathLike[str]) -> None:
+    def save(self, path: str | os.PathLike[str] | BinaryIO) -> None:
+        """The learnt model as ``.npz`` (a path, or an open binary file)."""
         assert self.X is not None and self.y is not None
         np.savez_compressed(path, X=self.X.astype(np.float16), y=self.y, mu=self.mu,
                             sd=self.sd, names=np.array(self.names))
