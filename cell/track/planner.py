@@ -59,7 +59,7 @@ def workspace_from_config(cfg: Any) -> Any:
 class TrackingPlanner:
     def __init__(self, cfg: Any, calibration: Any, *, policy: str | None = None,
                  tools: ToolGeometry | None = None, start_wait_s: float = 1.5,
-                 early_s: float = 0.08,
+                 early_s: float = 0.08, replan_s: float = 0.05,
                  **param_overrides: Any) -> None:
         self.cfg = cfg
         frame = calibration if isinstance(calibration, BeltFrame) else \
@@ -77,6 +77,13 @@ class TrackingPlanner:
         # started yet (the robot stays where it is; something better may come)
         self.start_wait_s = start_wait_s
         self.early_ns = int(early_s * 1e9)  # how much faster than planned the robot may be
+        # an idle robot re-plans when the table changes (a target added, confirmed, moved,
+        # relabelled, released or gone), when a waiting plan becomes startable, and at least
+        # every ``replan_s``; not every scan (a plan over 50 targets costs ~200 µs, a scan 2 ms).
+        # The baseline polls on its own 30 ms ticks, as the reference does.
+        self.replan_ns = int(replan_s * 1e9) if self.tracking.policy.name == "intercept" else 0
+        self._replan_at_ns = 0
+        self._replan_version = -1
 
     # -- Planner protocol ----------------------------------------------------------------
     def observe(self, inp: InputImage, now_ns: int) -> tuple[Event, ...]:
@@ -94,8 +101,16 @@ class TrackingPlanner:
         from cell.fsm.pick_machine import PickJob
 
         trk = self.tracking
-        plan = trk.policy.choose(now_ns, inp.robot, trk.table, trk.belt)
+        table = trk.table
+        if table.version == self._replan_version and now_ns < self._replan_at_ns:
+            return None  # nothing changed since the last look found nothing to start
+        plan = trk.policy.choose(now_ns, inp.robot, table, trk.belt)
         if plan is None or plan.wait_s > self.start_wait_s:
+            self._replan_version = table.version
+            self._replan_at_ns = now_ns + self.replan_ns
+            if plan is not None:  # look again when it may start, if that is sooner
+                self._replan_at_ns = min(self._replan_at_ns, now_ns + max(
+                    0, int((plan.wait_s - self.start_wait_s) * 1e9)))
             return None
         # a plan that meets the object at the window entry pre-positions the robot there: the
         # job (descend_at_ns / track_from_ns) keeps it from descending or closing too early
@@ -149,6 +164,7 @@ class TrackingPlanner:
 
     def set_recipes(self, recipes: tuple[Any, ...]) -> None:
         self.tracking.set_recipes([RecipeView.from_config(r) for r in recipes])
+        self._replan_at_ns = 0  # new tools, priorities, bins: look again now
 
     def target_count(self) -> int:
         return len(self.tracking.table)

@@ -258,12 +258,12 @@ class InterceptPolicy(_PolicyBase):
         ranked.sort()
         q = _xyzr(robot)
         budget = self.max_candidates
-        waiting: tuple[Target, ToolChoice] | None = None
-        blocked: tuple[Target, ToolChoice, float] | None = None
+        waiting: PickPlan | None = None
+        blocked: PickPlan | None = None
 
-        def final(t: Target, choice: ToolChoice) -> PickPlan | None:
+        def final(plan: PickPlan) -> PickPlan:
             # the chosen plan only: how late its grasp may still start (a walk along the belt)
-            return self._intercept(t, choice, now_ns, s_now, v, q, up, down, last_start=True)
+            return self._with_last_start(plan, down)
 
         for _, _, _, t in ranked:
             budget -= 1
@@ -278,7 +278,7 @@ class InterceptPolicy(_PolicyBase):
             round_ = grip and t.length_mm <= self.round_ratio * t.width_mm
             if round_:  # its closing axis may turn, which changes the intercept's yaw
                 choice, clear = self._clear_axis(t, choice, targets)  # type: ignore[arg-type]
-            plan = self._intercept(t, choice, now_ns, s_now, v, q, up, down, last_start=False)
+            plan = self._intercept(t, choice, now_ns, s_now, v, q, up, down)
             if plan is None:
                 continue
             if grip and not round_:  # only a feasible plan's fingers are worth checking
@@ -288,18 +288,18 @@ class InterceptPolicy(_PolicyBase):
                 # (often that neighbour, which frees this one); this one only if nothing else
                 self._reject("finger_blocked", t)
                 if blocked is None:
-                    blocked = (t, choice, plan.wait_s)
+                    blocked = plan
                     budget = min(budget, self.blocked_budget)  # bounded: the blocked one waits
                 continue
             if plan.wait_s <= self.max_wait_s:
-                return final(t, choice)
+                return final(plan)
             # a target still upstream of the window would leave the robot idle: take it only
             # if nothing can be picked meanwhile (then it is the pre-positioned next one)
             if waiting is None:
-                waiting = (t, choice)
-        if blocked is not None and (waiting is None or blocked[2] <= self.max_wait_s):
-            return final(*blocked[:2])
-        return None if waiting is None else final(*waiting)
+                waiting = plan
+        if blocked is not None and (waiting is None or blocked.wait_s <= self.max_wait_s):
+            return final(blocked)
+        return None if waiting is None else final(waiting)
 
     def _clear_axis(self, t: Target, choice: ToolChoice, targets: Iterable[Target]
                     ) -> tuple[ToolChoice, bool]:
@@ -319,16 +319,29 @@ class InterceptPolicy(_PolicyBase):
             d = a - t.angle_b
             return math.hypot(w * math.cos(d), ln * math.sin(d))
 
+        # per neighbour: its box axes, and a lower bound on how far outside its box a finger
+        # can be: a point at distance ≥ D − half from the box centre (D: centre distance) is
+        # at least (D − half)/√2 − max(w, l)/2 outside it.  Sorted by that bound, the scan
+        # below stops at the first neighbour that cannot beat the nearest found.
+        r_half = math.sqrt(0.5)
+        hood = sorted(((math.hypot(o.bx0 - t.bx0, o.by - t.by) * r_half
+                        - max(o.width_mm, o.length_mm) / 2.0, math.cos(o.angle_b),
+                        math.sin(o.angle_b), o.bx0 - t.bx0, o.by - t.by,
+                        o.width_mm / 2.0, o.length_mm / 2.0) for o in near))
+
         def clearance(a: float) -> float:
             half = min(extent(a) * (1.0 + margin), tools.max_opening_mm) / 2.0 + self.finger_mm
+            fx, fy = half * math.cos(a), half * math.sin(a)
             best = _INF
-            for o in near:
-                cu, su = math.cos(o.angle_b), math.sin(o.angle_b)
-                for sgn in (-1.0, 1.0):
-                    px = t.bx0 + sgn * half * math.cos(a) - o.bx0
-                    py = t.by + sgn * half * math.sin(a) - o.by
+            reach = half * r_half
+            for bound, cu, su, dx, dy, hw, hl in hood:
+                if bound - reach >= best:
+                    break
+                for px, py in ((-fx - dx, -fy - dy), (fx - dx, fy - dy)):
                     pu, pv = px * cu + py * su, -px * su + py * cu
-                    best = min(best, max(abs(pu) - o.width_mm / 2.0, abs(pv) - o.length_mm / 2.0))
+                    c = max(abs(pu) - hw, abs(pv) - hl)
+                    if c < best:
+                        best = c
             return best
 
         a0 = t.angle_b
@@ -359,8 +372,8 @@ class InterceptPolicy(_PolicyBase):
         return None if plan is None else plan.approach
 
     def _intercept(self, t: Target, choice: ToolChoice, now_ns: int, s_now: float, v: float,
-                   q: tuple[float, float, float, float], up: float, down: float, *,
-                   last_start: bool = True) -> PickPlan | None:
+                   q: tuple[float, float, float, float], up: float, down: float
+                   ) -> PickPlan | None:
         p = self.params
         m = self.map
         mt = self.move_time
@@ -396,11 +409,7 @@ class InterceptPolicy(_PolicyBase):
             t_enter = (up - bxn) / v
             wait = t_enter - tau
             tau = t_enter
-        dwell = choice.dwell_s
-        if choice.tool != GRIPPER:
-            # the cup searches down for the surface, then waits for the vacuum up to its
-            # timeout: all of that on the moving object, which must stay reachable
-            dwell = self.search_s + max(choice.dwell_s, choice.suction_timeout_s)
+        dwell = self._dwell(choice)
         t0 = tau
         # the whole grasp must end inside the window; then it must be reachable throughout.
         # Not reachable yet (edge of the workspace): meet it further downstream, in at most
@@ -425,18 +434,56 @@ class InterceptPolicy(_PolicyBase):
         reasons = ("wait",) if wait > 0.0 else ()
         plan = self._build(t, choice, now_ns, s_now, v, tau, desc_s, r, (ox, oy, oz),
                            stream=True, halt=False, wait_s=max(wait, 0.0), reasons=reasons)
-        if v > 1e-6 and last_start:
-            # how late the grasp may still start: walk on until the flange at the end of the
-            # grasp leaves the workspace (a late robot must give up, not command the move)
-            te = tau
-            while te < tau + 3.0:
-                nxt = te + 0.05
-                xe, ye, ze = m.robot(bxn + v * (nxt + dwell), by)
-                if bxn + v * (nxt + dwell) > down or not ws(xe - ox, ye - oy, ze + h - oz):
-                    break
-                te = nxt
-            plan = replace(plan, t_last_start_ns=now_ns + int(te * 1e9))
         return plan
+
+    def _dwell(self, choice: ToolChoice) -> float:
+        """How long the tool stays on the moving object: the gripper's close dwell; the cup's
+        search down for the surface, then its wait for the vacuum up to the timeout."""
+        if choice.tool == GRIPPER:
+            return choice.dwell_s
+        return self.search_s + max(choice.dwell_s, choice.suction_timeout_s)
+
+    def _with_last_start(self, plan: PickPlan, down: float, coarse_s: float = 0.25,
+                         fine_s: float = 0.05, span_s: float = 3.0) -> PickPlan:
+        """``plan`` with how late its grasp may still start: the last time (to ``fine_s``)
+        at which the flange at the end of the grasp is still inside the workspace and the
+        window (a late robot must give up, not command the move).  The path along the belt
+        crosses the workspace edge once, so a coarse walk then halving finds it."""
+        v = plan.v_mm_s
+        if v <= 1e-6:
+            return plan
+        m, ws = self.map, self.in_workspace
+        bxn, by = plan.bx0 + plan.s_ref, plan.by
+        ox, oy, oz = plan.offset
+        h = plan.pick_dz
+        dwell = self._dwell(plan.choice)
+        tau = (plan.t_intercept_ns - plan.t_plan_ns) * 1e-9
+
+        def inside(te: float) -> bool:
+            bx = bxn + v * (te + dwell)
+            if bx > down:
+                return False
+            xe, ye, ze = m.robot(bx, by)
+            return ws(xe - ox, ye - oy, ze + h - oz)
+
+        lo, hi = tau, tau + span_s  # inside(lo) holds (the intercept checked it)
+        te = lo + coarse_s
+        while te < hi:
+            if not inside(te):
+                hi = te
+                break
+            lo = te
+            te += coarse_s
+        else:
+            if inside(hi):
+                lo = hi
+        while hi - lo > fine_s:
+            mid = 0.5 * (lo + hi)
+            if inside(mid):
+                lo = mid
+            else:
+                hi = mid
+        return replace(plan, t_last_start_ns=plan.t_plan_ns + int(lo * 1e9))
 
     def move_for(self, plan: PickPlan, stage: Stage, now_ns: int, belt: BeltTracker | None,
                  robot: Any = None) -> MoveSpec | None:

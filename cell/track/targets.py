@@ -88,7 +88,7 @@ class TargetTable:
 
     __slots__ = (
         "params", "map", "_targets", "_next_id", "_gone", "seen", "merged", "dropped_full",
-        "passed", "_r2",
+        "passed", "_r2", "version",
     )
 
     def __init__(self, params: TrackParams, belt_map: BeltMap) -> None:
@@ -102,6 +102,10 @@ class TargetTable:
         self.merged = 0  # detections merged into an existing target
         self.dropped_full = 0  # targets dropped because the table was full
         self.passed = 0  # targets that left past the downstream line unpicked
+        # bumped by every change a schedule could depend on (a target added, removed,
+        # confirmed, assigned or released; a merge that moved it or changed its label), not by
+        # merges that only add a hit: the planner re-plans on a change, not every scan
+        self.version = 0
 
     # ---------------------------------------------------------------- access
     def __len__(self) -> int:
@@ -177,6 +181,7 @@ class TargetTable:
                 t.state = TargetState.QUEUED
             self._targets[tid] = t
             self.seen += 1
+            self.version += 1
             created += 1
         return created
 
@@ -190,11 +195,16 @@ class TargetTable:
             t.track_id = d.track_id
         v = t.votes
         v[d.label] = v.get(d.label, 0.0) + d.confidence
-        t.label = max(v, key=v.__getitem__)
+        label = max(v, key=v.__getitem__)
+        if label != t.label:
+            t.label = label
+            self.version += 1
         if t.state is TargetState.NEW and t.hits >= self.params.min_hits:
             t.state = TargetState.QUEUED
+            self.version += 1
         # geometry follows the best detection, but never under a pick that is running
         if d.confidence > t.confidence and t.state is not TargetState.ASSIGNED:
+            self.version += 1
             t.confidence = d.confidence
             t.bx0, t.by = bx0, by
             t.angle_b = math.radians(d.angle_deg) - theta
@@ -242,6 +252,7 @@ class TargetTable:
             return False
         t.state = TargetState.ASSIGNED
         t.attempts += 1
+        self.version += 1
         return True
 
     def release(self, tid: int, reason: str = "") -> bool:
@@ -251,6 +262,7 @@ class TargetTable:
             return False
         t.state = TargetState.QUEUED
         t.reason = reason
+        self.version += 1
         return True
 
     def mark_picked(self, tid: int, now_ns: int) -> bool:
@@ -275,6 +287,7 @@ class TargetTable:
         t.state = state
         t.reason = reason
         del self._targets[t.id]
+        self.version += 1
         if len(self._gone) >= 4096:  # nobody drains: keep the newest, never grow unbounded
             del self._gone[:1024]
         self._gone.append(GoneRecord(

@@ -66,3 +66,75 @@ def test_a_finger_blocked_target_is_picked_after_its_free_neighbour(params, bmap
     assert plan is not None and plan.target_id == blocker.id
     plan = pol.choose(now, (0.0, 0.0, -790.0, 0.0), [b], belt)
     assert plan is not None and plan.target_id == b.id
+
+
+def _brute_clear_axis(pol, t, choice, others):
+    """The finger check without pruning: every neighbour, every angle (the oracle)."""
+    import math as m
+    from dataclasses import replace
+
+    w, ln, tools = t.width_mm, t.length_mm, pol.tools
+    near = [o for o in others if abs(o.bx0 - t.bx0) < 250.0 and abs(o.by - t.by) < 250.0]
+    if not near:
+        return choice, True
+    margin = min(max(pol.book[t.label].opening_margin, 0.0), tools.max_margin)
+
+    def extent(a):
+        d = a - t.angle_b
+        return m.hypot(w * m.cos(d), ln * m.sin(d))
+
+    def clearance(a):
+        half = min(extent(a) * (1.0 + margin), tools.max_opening_mm) / 2.0 + pol.finger_mm
+        best = m.inf
+        for o in near:
+            cu, su = m.cos(o.angle_b), m.sin(o.angle_b)
+            for sgn in (-1.0, 1.0):
+                px = t.bx0 + sgn * half * m.cos(a) - o.bx0
+                py = t.by + sgn * half * m.sin(a) - o.by
+                pu, pv = px * cu + py * su, -px * su + py * cu
+                best = min(best, max(abs(pu) - o.width_mm / 2.0, abs(pv) - o.length_mm / 2.0))
+        return best
+
+    a0 = t.angle_b
+    c0 = clearance(a0)
+    if c0 >= pol.clear_mm:
+        return choice, True
+    if ln > pol.round_ratio * w:
+        return choice, False
+    best_a, best_c = a0, c0
+    for k in range(1, 12):
+        a = a0 + m.radians(15.0 * k)
+        c = clearance(a)
+        if c > best_c + 1.0:
+            best_a, best_c = a, c
+    if best_a == a0:
+        return choice, False
+    opening = min(extent(best_a) * (1.0 + margin), tools.max_opening_mm)
+    return (replace(choice, grasp_axis_deg=m.degrees(pol.map.robot_yaw(best_a)), opening_mm=opening),
+            best_c >= pol.clear_mm)
+
+
+def test_pruned_finger_check_agrees_with_every_neighbour_checked(params, bmap):
+    """The check stops at the first neighbour whose lower bound cannot beat the nearest found;
+    on 400 random crowded scenes it gives exactly what checking every neighbour gives."""
+    import random
+
+    book = recipe_book([RecipeView("fruit", frozenset({"fruit"}), tool="gripper", bin="residual"),
+                        RecipeView("plastic", frozenset({"plastic_bottle"}), tool="gripper", bin="plastic")])
+    pol = InterceptPolicy(params, book, bmap, in_workspace=lambda *a: True)
+    rng = random.Random(7)
+    turned = blocked = 0
+    for k in range(400):
+        label = "fruit" if k % 2 else "plastic_bottle"
+        w = rng.uniform(55.0, 80.0)
+        t = _t(1, label, 1000.0, 0.0, w, w * rng.uniform(1.0, 1.1) if label == "fruit" else 200.0,
+               angle=rng.uniform(-math.pi, math.pi))
+        others = [_t(2 + i, "plastic_bottle", 1000.0 + rng.uniform(-200.0, 200.0),
+                     rng.uniform(-200.0, 200.0), rng.uniform(30.0, 90.0), rng.uniform(60.0, 220.0),
+                     angle=rng.uniform(-math.pi, math.pi)) for i in range(rng.randint(1, 12))]
+        choice, _ = choose_tool(t, book, params, pol.tools, bmap)
+        got = pol._clear_axis(t, choice, [t] + others)
+        assert got == _brute_clear_axis(pol, t, choice, others), k
+        turned += got[0] != choice
+        blocked += not got[1]
+    assert turned > 10 and blocked > 10  # the scenes exercise both outcomes

@@ -109,3 +109,50 @@ def test_policy_min_confidence_gates_picking(cfg):
     assert TrackingPlanner(strict, nominal_frame()).params.min_confidence == 0.9
     loose = _replace(strict, policy=_replace(strict.policy, min_confidence=0.1))
     assert TrackingPlanner(loose, nominal_frame()).params.min_confidence == 0.3  # the vision floor
+
+
+def test_an_idle_planner_replans_on_change_not_every_scan(cfg):
+    """With nothing startable, next_job asks the scheduler again only when the table changes,
+    when a waiting plan becomes startable, or after replan_s; the answer is the same job."""
+    from cell.track.planner import TrackingPlanner
+
+    frame = nominal_frame()
+    recipe = next(r for r in cfg.recipes if r.tool == "gripper" and r.width_range_mm[0] <= 60 <= r.width_range_mm[1]
+                  and r.length_range_mm[0] <= 200 <= r.length_range_mm[1])
+    label = sorted(recipe.labels)[0]
+    robot = RobotIn(x=0.0, y=0.0, z=-790.0, health=Health.OK, powered=True)
+    v, t0 = 104.0, 1_000_000_000
+
+    def run(replan_s):
+        pl = TrackingPlanner(cfg, frame, replan_s=replan_s)
+        calls = []
+        choose = pl.tracking.policy.choose
+        pl.tracking.policy.choose = lambda *a, **k: calls.append(a[0]) or choose(*a, **k)
+        # the camera sees the object 300 mm upstream of the window; later views refine it
+        up, _ = window_from_frame(frame)
+        for i in range(2000):  # 2 ms scans
+            now = t0 + i * 2_000_000
+            enc = EncoderIn(count=v * i * 0.002 / KE, t_ns=now, health=Health.OK)
+            dets = ()
+            if 50 <= i < 400 and i % 33 == 17:  # a view every 66 ms, exposed 1 ms before
+                te = now - 1_000_000
+                # in belt x at scan 50 the object is 300 mm before the line; it rides along
+                bx = up - 300.0 + v * (te - t0 - 100_000_000) * 1e-9
+                c, s = math.cos(frame.theta), math.sin(frame.theta)
+                dets = (det(te, c * bx, s * bx, label=label),)
+            inp = InputImage(encoder=enc, robot=robot, detections=dets)
+            pl.observe(inp, now)
+            job = pl.next_job(InputImage(encoder=enc, robot=robot), now)
+            if job is not None:
+                return job, now, calls
+        return None, None, calls
+
+    job0, at0, every = run(0.0)  # re-plan every scan: the old behaviour
+    job1, at1, gated = run(0.05)
+    assert job0 is not None and job1 is not None
+    assert job1.target_id == job0.target_id
+    assert abs(at1 - at0) <= 2_000_000  # started in the same scan, or the next
+    assert len(gated) < len(every) / 5
+    # between two looks: at most replan_s, unless the table changed
+    gaps = [b - a for a, b in zip(gated, gated[1:])]
+    assert max(gaps) <= 50_000_000

@@ -284,3 +284,32 @@ def test_no_plan_without_a_fresh_encoder(bmap, params, book, ws):
     assert pol.choose(now, HOME, tab, belt) is not None
     late = now + params.stale_ns + 1
     assert pol.choose(late, HOME, tab, belt) is None and pol.rejects["belt_stale"] == 1
+
+
+def test_last_start_is_the_last_reachable_start(bmap, params, book, ws):
+    """How late the grasp may start: found by a coarse walk and halving, checked against a
+    1 ms walk along the belt (the flange at the end of the grasp inside the workspace)."""
+    now = T0 + 2_000_000_000
+    belt = belt_until(now)
+    pol = InterceptPolicy(params, book, bmap, in_workspace=ws)
+    down = params.downstream_mm - params.downstream_margin_mm
+    for by, label in ((0.0, "plastic_bottle"), (-180.0, "carton"), (170.0, "glass_bottle")):
+        tab = TargetTable(params, bmap)
+        place(tab, belt, 900.0, by, now, label=label)
+        plan = pol.choose(now, HOME, tab, belt)
+        assert plan is not None and plan.t_last_start_ns > plan.t_intercept_ns
+        bxn = plan.bx0 + plan.s_ref
+        ox, oy, oz = plan.offset
+        dwell = pol._dwell(plan.choice)
+
+        def inside(te):
+            bx = bxn + V * (te + dwell)
+            x, y, z = bmap.robot(bx, plan.by)
+            return bx <= down and ws(x - ox, y - oy, z + plan.pick_dz - oz)
+
+        te = (plan.t_intercept_ns - now) * 1e-9
+        while te < (plan.t_intercept_ns - now) * 1e-9 + 3.0 and inside(te + 0.001):
+            te += 0.001
+        last = (plan.t_last_start_ns - now) * 1e-9
+        assert inside(last)  # never later than reachable
+        assert te - 0.051 <= last <= te + 1e-9

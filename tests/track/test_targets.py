@@ -145,3 +145,35 @@ def test_a_target_keeps_the_height_of_what_it_lies_on(bmap, params):
     # a better view replaces the geometry, its height with it
     tab.add_detections([det(T0 + 1, 30.0, -20.0, conf=0.95)], belt, T0 + 1)
     assert t.raised_mm == 0.0 and t.hits == 2
+
+
+def test_version_counts_changes_a_schedule_depends_on(bmap, params):
+    """The planner re-plans when ``version`` moves: added, relabelled, moved, confirmed,
+    assigned, released or removed; a merge that only adds a hit leaves it alone."""
+    belt = run_belt(V, T0, seconds=2.0)
+    tab = TargetTable(params, bmap)
+    now = T0 + 1_000_000_000
+    v = tab.version
+    tab.add_detections([det(T0 + 300_000_000, 10.0, 5.0, conf=0.8)], belt, now)
+    assert tab.version > v
+    (t,) = tab.values()
+    dx = V * 0.066
+    c, s = math.cos(bmap.frame.theta), math.sin(bmap.frame.theta)
+
+    def again(k, **kw):
+        return det(T0 + 300_000_000 + k * 66_000_000, 10.0 + k * dx * c, 5.0 + k * dx * s, **kw)
+
+    v = tab.version
+    tab.add_detections([again(1, conf=0.7)], belt, now)  # a hit, nothing better
+    assert tab.version == v and t.hits == 2
+    tab.add_detections([again(2, conf=0.85)], belt, now)  # better view: geometry moves
+    assert tab.version > v
+    v = tab.version
+    for k in (3, 4, 5):  # 2.35 for plastic; the third glass view flips the vote
+        tab.add_detections([again(k, label="glass_bottle", conf=0.8)], belt, now)
+    assert t.label == "glass_bottle" and tab.version > v
+    for change in (lambda: tab.assign(t.id), lambda: tab.release(t.id),
+                   lambda: tab.mark_missed(t.id, "x", now)):
+        v = tab.version
+        assert change()
+        assert tab.version > v
