@@ -27,8 +27,10 @@ def load_scenario(name: str) -> Any:
         raise ConfigError([Problem(name, 1, 1, "--scenario", str(exc))]) from None
 
 
-def _grasped(phases: Any) -> bool:
-    return any(k == "grasp" for k, _ in phases)
+def _attempted(pick: dict[str, Any]) -> bool:
+    """The cell's own count of attempts: picks whose tool acted on the object (fingers
+    closed or the valve opened), as the truth counts a tool touching it."""
+    return bool(pick.get("actuated")) or any(k == "grasp" for k, _ in pick["phases_ms"])
 
 
 def run_sort_bench(cfg: Config, scenario_name: str, *, policy: str = "intercept", minutes: float = 10.0,
@@ -62,7 +64,7 @@ def run_sort_bench(cfg: Config, scenario_name: str, *, policy: str = "intercept"
     hours = run.sim_s / 3600.0
     successful = s["success"]
     attempts = s["attempts"]
-    grasped = [p for p in picks if _grasped(p["phases_ms"])]
+    grasped = [p for p in picks if _attempted(p)]
     self_ok = sum(1 for p in grasped if p["result"] == "ok")
     by_cat = {}
     for label, d in s["by_label"].items():

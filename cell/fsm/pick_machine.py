@@ -131,6 +131,9 @@ class PickOutcome:
     phases_ms: dict[str, float] = field(default_factory=dict)
     grasp_xyz: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     bin_name: str = ""
+    # the tool acted on the object — fingers closed, or the valve opened over it (a cup
+    # searching for a porous carton's surface never seals, yet it was an attempt)
+    actuated: bool = False
 
 
 _SCRIPTED = (PickState.APPROACH, PickState.DESCEND, PickState.GRASP)
@@ -204,7 +207,7 @@ class PickMachine:
         self._grasp_xyz = (math.nan, math.nan, math.nan)
         self._gripper = GripperOut(GripperMode.OPEN, job.opening_mm, 0.0) if job.tool == "gripper" \
             else GripperOut(GripperMode.OPEN, 130.0, 0.0)
-        self._valve = False
+        self._valve = self._actuated = False
         self._enter("begin", now_ns)
 
     def abort(self, now_ns: int, reason: str) -> None:
@@ -277,8 +280,9 @@ class PickMachine:
                 self._grasp_xyz = (rb.x, rb.y, rb.z)
                 if job.tool == "gripper":
                     self._gripper = GripperOut(GripperMode.CLOSE, 0.0, job.force_n)
+                    self._actuated = True
                 else:
-                    self._valve = True
+                    self._valve = self._actuated = True
                 self._enter("touched", now_ns)
             return cmds
         if st is PickState.GRASP:
@@ -369,7 +373,7 @@ class PickMachine:
             if rb.z - job.search_z < t.grasp_tol_mm and math.hypot(rb.x - tx, rb.y - ty) < t.reach_tol_mm \
                     and abs(_wrap180(rb.r - job.yaw_deg)) < t.yaw_tol_deg and rb.t_ns >= job.track_from_ns:
                 self._search_ns = now_ns
-                self._valve = True
+                self._valve = self._actuated = True
             return cmds
         if inp.vacuum.pressure_kpa <= job.contact_kpa and inp.vacuum.t_ns > self._search_ns:
             # the cup met a surface: stop there (a little into the bellows) and let it seal
@@ -426,8 +430,9 @@ class PickMachine:
                 self._grasp_xyz = (inp.robot.x, inp.robot.y, inp.robot.z)
                 if job.tool == "gripper":
                     self._gripper = GripperOut(GripperMode.CLOSE, 0.0, job.force_n)
+                    self._actuated = True
                 else:
-                    self._valve = True
+                    self._valve = self._actuated = True
                 self._enter("touched", now_ns)
                 return self._send_stage("grasp", inp, now_ns)
             return ()
@@ -446,6 +451,7 @@ class PickMachine:
     # -- internals -----------------------------------------------------------------------
     _refused_before: int | None = None
     _blocked: str = ""  # set by _move when a move was held back (outside the workspace)
+    _actuated: bool = False  # see PickOutcome.actuated
 
     def note_refusals(self, refused: int) -> None:
         """The driver's cumulative refusal count when the pick starts (to see new ones)."""
@@ -499,7 +505,8 @@ class PickMachine:
         job = self.job
         assert job is not None
         self.outcome = PickOutcome(job.target_id, job.category, job.tool, result, reason, self.started_ns,
-                                   now_ns, dict(self.phases), self._grasp_xyz, job.bin_name)
+                                   now_ns, dict(self.phases), self._grasp_xyz, job.bin_name,
+                                   self._actuated)
         self.job = None if result is not PickResult.ABORTED else self.job
 
 
@@ -507,7 +514,8 @@ def outcome_event(o: PickOutcome) -> Event:
     return Event("pick.done", (
         ("target", o.target_id), ("category", o.category), ("tool", o.tool), ("result", o.result.value),
         ("reason", o.reason), ("t_start_ns", o.t_start_ns), ("t_end_ns", o.t_end_ns),
-        ("phases_ms", tuple(sorted(o.phases_ms.items()))), ("grasp_xyz", o.grasp_xyz), ("bin", o.bin_name)))
+        ("phases_ms", tuple(sorted(o.phases_ms.items()))), ("grasp_xyz", o.grasp_xyz), ("bin", o.bin_name),
+        ("actuated", o.actuated)))
 
 
 def _wrap180(a: float) -> float:

@@ -127,3 +127,17 @@ def test_fingers_still_narrowing_hold_the_descent():
     m, trace = run(job("gripper", grasp_z=BELT_Z + 10.0), finger_mm=lambda now: 70.0 if now >= settled else 85.0,
                    fingers_moving=lambda now: now < settled, until=lambda m: m.current is PickState.GRASP)
     assert min(t for t, st, _, _, _ in trace if st is PickState.DESCEND) >= settled
+
+
+def test_an_attempt_is_a_tool_acting_on_the_object():
+    """``actuated``: the cup searching with its valve open is an attempt, even when the
+    object (a porous carton) never seals before it leaves the window; a pick that gives up
+    during the approach is not."""
+    start = 1000 * MS
+    m, _ = run(job(search_z=-880.0, window_end_ns=start + 70 * MS), vacuum_at_z=None)
+    assert m.outcome.result is PickResult.OUT_OF_WINDOW and m.outcome.actuated
+    assert "grasp" not in m.outcome.phases_ms  # (the old count missed it)
+    m, _ = run(job(search_z=-880.0, window_end_ns=start + 20 * MS), vacuum_at_z=None)
+    assert m.outcome.result is PickResult.OUT_OF_WINDOW and not m.outcome.actuated
+    m, _ = run(job(tool="gripper"), finger_mm=lambda now: 70.0)  # closed on a 70 mm object
+    assert m.outcome.result is PickResult.OK and m.outcome.actuated
