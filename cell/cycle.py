@@ -48,6 +48,10 @@ class ScanStatistics:
     scan_us: Percentiles
     wake_us: Percentiles  # time from the end of the sleep to the deadline (spin length)
     watchdog_trips: int
+    # how the overruns came: in how many stalls, the longest (one 100 ms host stall skips 50
+    # periods; 50 separate late scans point at the step or the load instead)
+    overrun_events: int = 0
+    longest_stall_ms: float = 0.0
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -56,7 +60,8 @@ class ScanStatistics:
             "lateness_us": {"p50": self.lateness_us.p50, "p99": self.lateness_us.p99,
                             "p999": self.lateness_us.p999, "max": self.lateness_us.max},
             "scan_us": {"p50": self.scan_us.p50, "p99": self.scan_us.p99, "max": self.scan_us.max},
-            "watchdog_trips": self.watchdog_trips,
+            "watchdog_trips": self.watchdog_trips, "overrun_events": self.overrun_events,
+            "longest_stall_ms": self.longest_stall_ms,
         }
 
 
@@ -71,6 +76,8 @@ class RollingStats:
         self.wake = np.zeros(window, dtype=np.int64)
         self.n = 0
         self.overruns = 0
+        self.overrun_events = 0
+        self.longest_stall_ns = 0
         self.watchdog_trips = 0
         self.max_lateness = 0
         self.max_duration = 0
@@ -101,7 +108,8 @@ class RollingStats:
             period_ms=self.period_ns / 1e6, cycles=self.n, overruns=self.overruns,
             overrun_rate=(self.overruns / total) if total else 0.0,
             lateness_us=pct(self.lateness, self.max_lateness), scan_us=pct(self.duration, self.max_duration),
-            wake_us=pct(self.wake, int(self.wake[:k].max()) if k else 0), watchdog_trips=self.watchdog_trips)
+            wake_us=pct(self.wake, int(self.wake[:k].max()) if k else 0), watchdog_trips=self.watchdog_trips,
+            overrun_events=self.overrun_events, longest_stall_ms=self.longest_stall_ns / 1e6)
 
 
 class Watchdog:
@@ -218,6 +226,8 @@ class ScanEngine:
                 if lateness >= period:  # missed whole periods: skip them, count them
                     missed = lateness // period
                     stats.overruns += int(missed)
+                    stats.overrun_events += 1
+                    stats.longest_stall_ns = max(stats.longest_stall_ns, lateness)
                     deadline += missed * period
                     lateness = t0 - deadline
                 self.watchdog.begin(t0)

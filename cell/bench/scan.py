@@ -93,7 +93,8 @@ def main(args: argparse.Namespace) -> int:
     print(f"  period        {d['period_ms']:.3f} ms   cycles {d['cycles']}")
     print(f"  lateness  µs  p50 {la['p50']:8.1f}  p99 {la['p99']:8.1f}  p99.9 {la['p999']:8.1f}  max {la['max']:8.1f}")
     print(f"  scan      µs  p50 {sc['p50']:8.1f}  p99 {sc['p99']:8.1f}  max {sc['max']:8.1f}")
-    print(f"  overruns      {d['overruns']}  (rate {d['overrun_rate']:.2e})")
+    print(f"  overruns      {d['overruns']}  (rate {d['overrun_rate']:.2e}; in {d['overrun_events']} stalls, "
+          f"the longest {d['longest_stall_ms']:.1f} ms)")
     for n in d["notes"]:
         print(f"  note: {n}")
     return 0

@@ -35,6 +35,8 @@ def test_overrun_skips_missed_periods_instead_of_catching_up() -> None:
 
     stats = _engine(step).run(max_cycles=30)
     assert stats.overruns >= 4
+    # one stall, about 11 ms long (more only if the host stalled the test too)
+    assert stats.overrun_events >= 1 and stats.longest_stall_ms >= 8.0
     gaps = [b - a for a, b in zip(nows[9:], nows[10:])]
     # catch-up would run the ~5 missed scans back to back (gaps of tens of µs); skipping runs
     # none of them: at most one short gap (the late scan re-joining the deadline grid)
