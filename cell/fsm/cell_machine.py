@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+from types import MappingProxyType
 
 from transitions import Machine, MachineError
 
@@ -19,6 +20,9 @@ class CellState(str, enum.Enum):
     CALIBRATE_3 = "calibrate_3"
     RUN = "run"
     FAULT = "fault"
+
+
+_CELL_STATES = MappingProxyType({s.value: s for s in CellState})
 
 
 class FaultReason(str, enum.Enum):
@@ -87,7 +91,7 @@ class CellMachine:
 
     @property
     def current(self) -> CellState:
-        return CellState(self.state)
+        return _CELL_STATES[self.state]  # a lookup: Enum(value) costs µs, asked every scan
 
     def fire(self, trigger: str) -> bool:
         """Fire ``trigger`` if it is valid from the current state; False when it is not."""

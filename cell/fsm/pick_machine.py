@@ -14,6 +14,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Callable
 
 from transitions import Machine
@@ -137,6 +138,8 @@ class PickOutcome:
 
 
 _SCRIPTED = (PickState.APPROACH, PickState.DESCEND, PickState.GRASP)
+_PICK_STATES = MappingProxyType({s.value: s for s in PickState})
+_IDLE = PickState.IDLE.value
 
 _FLOW = [
     ("begin", PickState.IDLE, PickState.APPROACH),
@@ -177,11 +180,11 @@ class PickMachine:
     # -- public --------------------------------------------------------------------------
     @property
     def current(self) -> PickState:
-        return PickState(self.state)
+        return _PICK_STATES[self.state]  # a lookup: Enum(value) costs µs, asked ~7 times a scan
 
     @property
     def busy(self) -> bool:
-        return self.current is not PickState.IDLE
+        return self.state != _IDLE
 
     @property
     def gripper(self) -> GripperOut:
