@@ -36,14 +36,19 @@ def make_planner(cfg: Config, n_targets: int) -> Planner:
 
 
 def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt: int = 0,
-                   cpus: tuple[int, ...] = (), targets: int = 50) -> dict[str, object]:
+                   cpus: tuple[int, ...] = (), targets: int = 50, empty: bool = False) -> dict[str, object]:
+    """``empty``: the engine with a step that does nothing — the host's own floor (what its
+    scheduler and hypervisor alone cost in lateness and overruns)."""
     planner = make_planner(cfg, targets)
     ctl = Controller(cfg, planner, calibrated=True)
     io = SimulatedIO(belt_mm_s=cfg.belt.nominal_speed_mm_s, counts_per_mm=cfg.belt.counts_per_mm)
     feed: Callable[[int], tuple] = getattr(planner, "feed", lambda now: ())
     started = [False]
+    idle_in, idle_out = InputImage(), OutputImage()
 
     def read() -> InputImage:
+        if empty:
+            return idle_in
         now = time.monotonic_ns()
         io.advance(now)
         inp = io.read(feed(now))
@@ -53,7 +58,10 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
         return inp
 
     def write(out: OutputImage) -> None:
-        io.write(out)
+        if not empty:
+            io.write(out)
+
+    step = (lambda inp, now: idle_out) if empty else ctl.step
 
     ctx = mp.get_context("spawn")
     stop = ctx.Event()
@@ -63,7 +71,7 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
         worker.start()
         time.sleep(0.5)
     notes = apply_realtime(rt, cpus)
-    engine = ScanEngine(int(period_ms * 1e6), read, ctl.step, write, window=max(1000, int(seconds * 1000 / period_ms)),
+    engine = ScanEngine(int(period_ms * 1e6), read, step, write, window=max(1000, int(seconds * 1000 / period_ms)),
                         watchdog_ns=cfg.timing.watchdog_ms * 1_000_000, gc_slack_ns=int(cfg.timing.gc_slack_ms * 1e6))
     try:
         stats = engine.run(duration_ns=int(seconds * 1e9))
@@ -77,13 +85,14 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
     d.update({"load": load, "targets": planner.target_count(), "state": ctl.cell.state,
               "picks": ctl.picks_ok + ctl.picks_failed, "rt_priority": rt if not notes else 0,
               "notes": notes, "host": f"{platform.node()} {os.cpu_count()} cores {platform.machine()}",
-              "planner": type(planner).__name__})
+              "planner": "none (empty step)" if empty else type(planner).__name__})
     return d
 
 
 def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
-    d = run_scan_bench(cfg, args.period_ms, args.seconds, args.load, args.rt, tuple(args.cpu or ()), args.targets)
+    d = run_scan_bench(cfg, args.period_ms, args.seconds, args.load, args.rt, tuple(args.cpu or ()), args.targets,
+                       args.empty)
     if args.json:
         print(json.dumps(d))
         return 0
@@ -109,5 +118,7 @@ def register_bench(bench: argparse._SubParsersAction) -> None:
     p.add_argument("--rt", type=int, default=0, help="SCHED_FIFO priority for the scan (0 = off)")
     p.add_argument("--cpu", type=int, action="append", help="pin the scan to this CPU (repeatable)")
     p.add_argument("--targets", type=int, default=50)
+    p.add_argument("--empty", action="store_true",
+                   help="a step that does nothing: the host's own lateness and overruns, for comparison")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=main)
