@@ -187,6 +187,9 @@ class ToolGeometry:
     # Fingertips over an object that lies on another stay this far above the one under it
     # (the vision's height for it is good to about ±8 mm).
     support_clearance_mm: float = 10.0
+    # length / width at most this: round (fruit). Its width is its diameter, the larger
+    # measured axis: a split between two touching fruits shaves the other one
+    round_ratio: float = 1.15
 
     @classmethod
     def from_config(cls, tools: Any, r_limit_deg: float = 180.0) -> "ToolGeometry":

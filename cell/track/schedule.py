@@ -215,7 +215,6 @@ class InterceptPolicy(_PolicyBase):
         super().__init__(*args, **kwargs)
         self.max_wait_s = max_wait_s  # plans idling longer yield to any that do not
         self.search_s = 0.3  # the suction cup's vacuum-sensing search (pick machine, ~6 %)
-        self.round_ratio = 1.15  # length/width below this: round, any closing axis will do
         self.finger_mm = 8.0  # finger half-thickness plus what a neighbour must leave free
         self.clear_mm = 4.0  # a finger this far outside a neighbour's outline is clear
         self.blocked_budget = 4  # candidates still tried once one was found finger-blocked
@@ -275,7 +274,7 @@ class InterceptPolicy(_PolicyBase):
                 continue
             clear = True
             grip = choice.tool == GRIPPER
-            round_ = grip and t.length_mm <= self.round_ratio * t.width_mm
+            round_ = grip and t.length_mm <= self.tools.round_ratio * t.width_mm
             if round_:  # its closing axis may turn, which changes the intercept's yaw
                 choice, clear = self._clear_axis(t, choice, targets)  # type: ignore[arg-type]
             plan = self._intercept(t, choice, now_ns, s_now, v, q, up, down)
@@ -310,12 +309,14 @@ class InterceptPolicy(_PolicyBase):
         near = [o for o in targets if o is not t and abs(o.bx0 - t.bx0) < 250.0 and abs(o.by - t.by) < 250.0]
         if not near or w <= 0.0:
             return choice, True
-        rotatable = ln <= self.round_ratio * w
         tools = self.tools
+        rotatable = ln <= tools.round_ratio * w
         margin = min(max(self.book[t.label].opening_margin if t.label in self.book else tools.max_margin,
                          0.0), tools.max_margin)
 
-        def extent(a: float) -> float:  # ellipse extent along direction a (rad) in F_B
+        def extent(a: float) -> float:  # along direction a (rad) in F_B: a round one's diameter,
+            if rotatable:  # else the ellipse's extent
+                return ln
             d = a - t.angle_b
             return math.hypot(w * math.cos(d), ln * math.sin(d))
 

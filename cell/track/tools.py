@@ -75,6 +75,8 @@ def choose_tool(
         if target.raised_mm > 0.0:
             height += target.raised_mm + tools.support_clearance_mm
         width = target.width_mm
+        if target.length_mm <= tools.round_ratio * width:
+            width = target.length_mm  # round: the diameter (see ToolGeometry.round_ratio)
         if not width > 0.0 or width >= tools.max_opening_mm:
             return None, "too_wide"
         margin = min(max(recipe.opening_margin, 0.0), tools.max_margin)

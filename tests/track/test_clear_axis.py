@@ -80,6 +80,8 @@ def _brute_clear_axis(pol, t, choice, others):
     margin = min(max(pol.book[t.label].opening_margin, 0.0), tools.max_margin)
 
     def extent(a):
+        if ln <= tools.round_ratio * w:  # round: its diameter along any axis
+            return ln
         d = a - t.angle_b
         return m.hypot(w * m.cos(d), ln * m.sin(d))
 
@@ -99,7 +101,7 @@ def _brute_clear_axis(pol, t, choice, others):
     c0 = clearance(a0)
     if c0 >= pol.clear_mm:
         return choice, True
-    if ln > pol.round_ratio * w:
+    if ln > tools.round_ratio * w:
         return choice, False
     best_a, best_c = a0, c0
     for k in range(1, 12):

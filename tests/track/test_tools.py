@@ -149,3 +149,14 @@ def test_fingers_close_above_what_an_object_lies_on(bmap, params, book):
     bag.raised_mm = 45.0
     s1, _ = choose_tool(bag, book, params, tg, bmap)
     assert s1.tool == "suction" and s1.pick_height_mm == s0.pick_height_mm
+
+
+def test_a_round_object_is_gripped_by_its_diameter(bmap, params, book):
+    """Length within 15 % of the width: round (fruit). A split between touching fruits shaves
+    one side, so the larger axis is its diameter; the opening is that plus 10 %."""
+    tg = ToolGeometry()
+    for w, ln in ((72.0, 80.0), (80.0, 80.0)):
+        c, why = choose_tool(target(bmap, params, width=w, length=ln), book, params, tg, bmap)
+        assert why == "" and c.opening_mm == pytest.approx(88.0)
+    c, _ = choose_tool(target(bmap, params, width=68.0, length=80.0), book, params, tg, bmap)
+    assert c.opening_mm == pytest.approx(74.8)  # 80/68 = 1.18: not round, across its width
