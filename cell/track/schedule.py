@@ -260,15 +260,23 @@ class InterceptPolicy(_PolicyBase):
         waiting: PickPlan | None = None
         blocked: PickPlan | None = None
 
-        def final(plan: PickPlan) -> PickPlan:
+        seen = 0  # ranked targets looked at in this call
+
+        def final(plan: PickPlan | None) -> PickPlan | None:
+            # those not looked at: others came first (priority, deadline, the budget); a
+            # target that passes unpicked for that reason says so in its statistics record
+            for _, _, _, o in ranked[seen:]:
+                if not o.reason:
+                    o.reason = "outranked"
             # the chosen plan only: how late its grasp may still start (a walk along the belt)
-            return self._with_last_start(plan, down)
+            return None if plan is None else self._with_last_start(plan, down)
 
         for _, _, _, t in ranked:
             budget -= 1
             if budget < 0:  # bounded time per call: the rest waits for the next call
                 self._reject("budget")
                 break
+            seen += 1
             choice = self._tool(t)
             if choice is None:
                 continue
@@ -298,7 +306,7 @@ class InterceptPolicy(_PolicyBase):
                 waiting = plan
         if blocked is not None and (waiting is None or blocked.wait_s <= self.max_wait_s):
             return final(blocked)
-        return None if waiting is None else final(waiting)
+        return final(waiting)
 
     def _clear_axis(self, t: Target, choice: ToolChoice, targets: Iterable[Target]
                     ) -> tuple[ToolChoice, bool]:

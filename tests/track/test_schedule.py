@@ -313,3 +313,18 @@ def test_last_start_is_the_last_reachable_start(bmap, params, book, ws):
         last = (plan.t_last_start_ns - now) * 1e-9
         assert inside(last)  # never later than reachable
         assert te - 0.051 <= last <= te + 1e-9
+
+
+def test_a_target_never_looked_at_passes_as_outranked(bmap, params, book, ws):
+    """The robot took others first (priority, then deadline): the one it never got to says
+    so when it leaves — not a bare "passed"."""
+    now = T0 + 2_000_000_000
+    belt = belt_until(now)
+    tab = TargetTable(params, bmap)
+    g = place(tab, belt, 1000.0, 0.0, now, label="glass_bottle")  # priority 2: first
+    p = place(tab, belt, 900.0, 100.0, now)  # priority 1
+    plan = InterceptPolicy(params, book, bmap, in_workspace=ws).choose(now, HOME, tab, belt)
+    assert plan.target_id == g.id and g.reason == "" and p.reason == "outranked"
+    later = now + 10_000_000_000
+    tab.update(later, belt_until(later))
+    assert {r.id: r.reason for r in tab.drain_gone()}[p.id] == "passed:outranked"
