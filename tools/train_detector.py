@@ -16,41 +16,21 @@ from __future__ import annotations
 import argparse
 import io
 import math
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
-from typing import BinaryIO, Callable
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from cell.fileio import write_atomic  # noqa: E402
 from cell.vision.bench import DISTRACTORS  # noqa: E402
 from cell.vision.cli import make_feed  # noqa: E402
 
 MODELS = ROOT / "cell" / "vision" / "models"
 BACKGROUND = "distractor"  # the classical detector's learnt "not a target" class
-
-
-def write_atomic(path: Path, write: Callable[[BinaryIO], object]) -> None:
-    """``write`` the file through a temp file beside it (fsync, rename): a shipped model or a
-    checkpoint is never left half written by a crash or a full disk."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 # -- classical ---------------------------------------------------------------------------------

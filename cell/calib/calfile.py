@@ -10,8 +10,6 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +19,7 @@ import yaml
 
 from cell.calib.camera import CameraModel
 from cell.calib.solve import CalibResult, TouchResidual
+from cell.fileio import write_text_atomic
 
 FORMAT = "cell-hece-ic-calibration"
 VERSION = 1
@@ -76,45 +75,10 @@ def to_dict(cf: CalibFile) -> dict[str, Any]:
 def write_calibration(path: str | Path, cf: CalibFile) -> Path:
     """Atomically write ``cf``; an existing file is kept as ``<path>.prev``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     d = to_dict(cf)
     text = json.dumps(d, indent=2) if path.suffix.lower() == ".json" else \
         yaml.safe_dump(d, sort_keys=False, default_flow_style=None, width=120)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        # mkstemp makes 0600; keep the old file's mode, or the usual 0644
-        os.chmod(tmp, (path.stat().st_mode & 0o777) if path.exists() else 0o644)
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        if path.exists():
-            prev = path.with_name(path.name + ".prev")
-            # a hard link keeps ``path`` valid the whole time; copy where links are not allowed
-            link_tmp = prev.with_name(prev.name + ".tmp")
-            try:
-                if link_tmp.exists():
-                    link_tmp.unlink()
-                os.link(path, link_tmp)
-            except OSError:
-                import shutil
-
-                shutil.copy2(path, link_tmp)
-            os.replace(link_tmp, prev)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    try:
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass  # directory fsync is not available everywhere (e.g. some network file systems)
-    return path
+    return write_text_atomic(path, text, keep_prev=True)
 
 
 def _matrix(src: str, d: dict[str, Any], key: str, shape: tuple[int, ...]) -> np.ndarray:
