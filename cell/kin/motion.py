@@ -27,6 +27,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 from cell.kin.delta import HORNET_565, DeltaGeometry, joint_rates
+from cell.kin.search import find_edge
 
 
 @dataclass(frozen=True, slots=True)
@@ -243,16 +244,5 @@ def intercept_time(p0: Sequence[float], target0: Sequence[float], velocity: Sequ
 
     if ok(0.0):
         return 0.0
-    lo, t = 0.0, step
-    while t <= t_max + 1e-12:
-        if ok(t):
-            hi = t
-            while hi - lo > tol:
-                mid = 0.5 * (lo + hi)
-                if ok(mid):
-                    hi = mid
-                else:
-                    lo = mid
-            return hi
-        lo, t = t, t + step
-    return None
+    edge = find_edge(ok, 0.0, t_max, step, tol)
+    return None if edge is None else edge[1]

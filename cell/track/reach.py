@@ -20,6 +20,7 @@ class FastWorkspace:
     def __init__(self, ws: Any = None, dz: float = 20.0, angles: int = 36,
                  margin_mm: float = 3.0, top_mm: float = 60.0) -> None:
         from cell.kin.delta import inverse
+        from cell.kin.search import find_edge
         from cell.kin.workspace import Workspace
 
         ws = Workspace() if ws is None else ws
@@ -39,16 +40,8 @@ class FastWorkspace:
             ca, sa = math.cos(ang), math.sin(ang)
             if inverse(0.0, 0.0, z, g) is None:
                 return -1.0
-            if inverse(rmax * ca, rmax * sa, z, g) is not None:
-                return rmax
-            lo, hi = 0.0, rmax
-            while hi - lo > 0.5:
-                mid = 0.5 * (lo + hi)
-                if inverse(mid * ca, mid * sa, z, g) is not None:
-                    lo = mid
-                else:
-                    hi = mid
-            return lo
+            edge = find_edge(lambda r: inverse(r * ca, r * sa, z, g) is not None, 0.0, rmax, rmax, 0.5)
+            return rmax if edge is None else edge[0]
 
         # the top of a Delta's workspace is not star-shaped about the axis (joint limits):
         # no table for the last ``top_mm`` below the ceiling, those go to the full check

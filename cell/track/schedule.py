@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass, replace
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
+from cell.kin.search import find_edge
 from cell.track.belt import BeltTracker
 from cell.track.frame import BeltMap
 from cell.track.movetime import MoveTimeModel, default_move_time
@@ -322,8 +323,10 @@ class InterceptPolicy(_PolicyBase):
         margin = min(max(self.book[t.label].opening_margin if t.label in self.book else tools.max_margin,
                          0.0), tools.max_margin)
 
-        def extent(a: float) -> float:  # along direction a (rad) in F_B: a round one's diameter,
-            if rotatable:  # else the ellipse's extent
+        def extent(a: float) -> float:
+            """Extent along direction ``a`` (rad, F_B): a round object's diameter, else the
+            ellipse's."""
+            if rotatable:
                 return ln
             d = a - t.angle_b
             return math.hypot(w * math.cos(d), ln * math.sin(d))
@@ -475,24 +478,12 @@ class InterceptPolicy(_PolicyBase):
             xe, ye, ze = m.robot(bx, by)
             return ws(xe - ox, ye - oy, ze + h - oz)
 
-        lo, hi = tau, tau + span_s  # inside(lo) holds (the intercept checked it)
-        te = lo + coarse_s
-        while te < hi:
-            if not inside(te):
-                hi = te
-                break
-            lo = te
-            te += coarse_s
+        if not inside(tau):  # (the intercept checked it; never later than the meeting)
+            last = tau
         else:
-            if inside(hi):
-                lo = hi
-        while hi - lo > fine_s:
-            mid = 0.5 * (lo + hi)
-            if inside(mid):
-                lo = mid
-            else:
-                hi = mid
-        return replace(plan, t_last_start_ns=plan.t_plan_ns + int(lo * 1e9))
+            edge = find_edge(inside, tau, tau + span_s, coarse_s, fine_s)
+            last = tau + span_s if edge is None else edge[0]
+        return replace(plan, t_last_start_ns=plan.t_plan_ns + int(last * 1e9))
 
     def move_for(self, plan: PickPlan, stage: Stage, now_ns: int, belt: BeltTracker | None,
                  robot: Any = None) -> MoveSpec | None:
