@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from cell import stats as st
+from cell.fileio import write_atomic, write_text_atomic
 
 _REL = re.compile(r"^-(\d+(?:\.\d+)?)\s*([smhdw])$")
 _UNIT_S = {"s": 1, "m": 60, "h": 3600, "d": 86400, "w": 604800}
@@ -90,10 +91,11 @@ def cmd_stats(args: argparse.Namespace) -> int:
     try:
         summ = st.summarize(conn, args.since, args.until)
         if args.csv:
-            with open(args.csv, "w", newline="") as f:
-                w = csv.writer(f)
-                w.writerow(st.PICK_COLUMNS)
-                w.writerows(st.pick_rows(conn, args.since, args.until))
+            buf = io.StringIO(newline="")
+            w = csv.writer(buf)
+            w.writerow(st.PICK_COLUMNS)
+            w.writerows(st.pick_rows(conn, args.since, args.until))
+            write_text_atomic(args.csv, buf.getvalue())
         if args.json:
             print(json.dumps(summ.as_dict(), indent=2, sort_keys=True))
         else:
@@ -165,22 +167,21 @@ def write_report(db: Path, out: Path, since: float | None = None,
         fig, summ = render_figure(conn, since, until)
     finally:
         conn.close()
-    out.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
     if out.suffix.lower() == ".png":
-        fig.savefig(out, dpi=100)
+        write_atomic(out, lambda f: f.write(buf.getvalue()))
     else:
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=100)
         png = base64.b64encode(buf.getvalue()).decode()
-        out.write_text(
+        write_text_atomic(out, (
             "<!doctype html><meta charset='utf-8'><title>cell report</title>"
             "<style>body{font-family:sans-serif;max-width:60em;margin:auto}"
             "pre{background:#f4f4f4;padding:1em}</style>"
             f"<h1>Sorting report</h1><p>database {html.escape(str(db))}, "
             f"generated {html.escape(_iso(time.time()))}</p>"
             f"<pre>{html.escape(format_summary(summ))}</pre>"
-            f"<img alt='report' src='data:image/png;base64,{png}'>", encoding="utf-8")
-    plt.close(fig)
+            f"<img alt='report' src='data:image/png;base64,{png}'>"))
 
 
 def cmd_report(args: argparse.Namespace) -> int:

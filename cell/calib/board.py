@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cell.fileio import write_atomic
+
 A4_LANDSCAPE_MM = (297.0, 210.0)
 RULER_MM = 100.0
 
@@ -132,7 +134,8 @@ def write_board(path: str | Path, spec: BoardSpec | None = None, dpi: float = 30
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".png":
-        plt.imsave(path, render_board(spec, dpi), cmap="gray", vmin=0, vmax=255, dpi=dpi)
+        img = render_board(spec, dpi)
+        write_atomic(path, lambda f: plt.imsave(f, img, cmap="gray", vmin=0, vmax=255, dpi=dpi, format="png"))
     elif suffix == ".pdf":
         write_vector_page(path, spec or BoardSpec())
     else:
@@ -175,5 +178,7 @@ def write_vector_page(path: Path, spec: BoardSpec, dpi: float | None = None) -> 
         ax.plot([xr + 10 * cm] * 2, [yr, yr - (4.0 if cm % 5 == 0 else 2.5)], color="black", linewidth=lw)
     ax.text(xr + RULER_MM + 5.0, yr, f"0 - {RULER_MM:.0f} mm; squares {s:g} mm; print at 100 % (no fit to page)",
             fontsize=8, va="center")
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    try:
+        write_atomic(path, lambda f: fig.savefig(f, dpi=dpi, format=Path(path).suffix.lstrip(".").lower() or "pdf"))
+    finally:
+        plt.close(fig)

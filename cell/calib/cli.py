@@ -11,6 +11,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from cell.fileio import write_text_atomic
+
 DEFAULT_CALFILE = "var/calibration.yaml"
 
 
@@ -170,9 +172,8 @@ def cmd_camera(args: argparse.Namespace) -> int:
     d = cal.to_dict()
     if args.out:
         p = Path(args.out)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(d, indent=2) if p.suffix.lower() == ".json" else
-                     yaml.safe_dump(d, sort_keys=False, default_flow_style=None), encoding="utf-8")
+        write_text_atomic(p, json.dumps(d, indent=2) if p.suffix.lower() == ".json" else
+                          yaml.safe_dump(d, sort_keys=False, default_flow_style=None))
     if args.json:
         print(json.dumps(d))
         return 0

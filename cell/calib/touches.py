@@ -24,6 +24,7 @@ import yaml
 from cell.calib.board import BoardSpec
 from cell.calib.solve import Touches
 from cell.confdsl import Problems, Section, open_file
+from cell.fileio import write_text_atomic
 
 
 @dataclass
@@ -86,8 +87,7 @@ class TouchLog:
 
 def write_touch_log(path: str | Path, log: TouchLog) -> None:
     """Write a touch log (e.g. from the live calibrate_2/3 steps) that read_touch_log accepts."""
-    Path(path).write_text(yaml.safe_dump(log.to_dict(), sort_keys=False, default_flow_style=None),
-                          encoding="utf-8")
+    write_text_atomic(path, yaml.safe_dump(log.to_dict(), sort_keys=False, default_flow_style=None))
 
 
 def _points(sec: Section, key: str, counts: tuple[int, ...], required: bool = True
