@@ -2,7 +2,10 @@
 """Train the shipped detectors on frames rendered by the simulator (offline tool).
 
     python tools/train_detector.py classical [--scenario paper-clean --scenario dense ...]
-        learns the classical detector's feature model → cell/vision/models/classical-sim.npz
+        learns the classical detector's feature model → cell/vision/models/classical-sim.npz:
+        the labelled examples and, with PyTorch (CPU), the small network head that classifies
+    python tools/train_detector.py classical --head-only
+        learns only the head again, on the examples already in the model file
     nice -n 19 python tools/train_detector.py yolo [--minutes 20]
         trains a tiny YOLOv8-layout detector with PyTorch (CPU) and exports
         cell/vision/models/sim-yolo.onnx with its class names in the metadata
@@ -115,25 +118,79 @@ def _label_blob(feed, fr, box, contour, boxes, gate_mm: float) -> str | None:
     return None
 
 
+def train_head(Z: np.ndarray, y: np.ndarray, n_classes: int, members: int = 5, hidden: int = 64,
+               epochs: int = 60, balance: float = 0.5, seed: int = 0):
+    """An ensemble of two-layer ReLU networks on standardised features ``Z`` (PyTorch, CPU).
+
+    Classes are weighted by (largest class / class size) ** ``balance``: the rare glass
+    bottle is otherwise outvoted by the many plastic ones it resembles.  No label smoothing:
+    the policy reads the confidence against a threshold, so it must be able to reach 1.
+    """
+    import torch
+
+    from cell.vision.detect_classical import MlpHead
+
+    freq = np.bincount(y, minlength=n_classes).astype(np.float64)
+    weight = torch.tensor((freq.max() / np.maximum(freq, 1.0)) ** balance, dtype=torch.float32)
+    X = torch.tensor(np.asarray(Z, np.float32))
+    Y = torch.tensor(np.asarray(y, np.int64))
+    nets = []
+    for m in range(members):
+        torch.manual_seed(seed + m)
+        net = torch.nn.Sequential(torch.nn.Linear(X.shape[1], hidden), torch.nn.ReLU(),
+                                  torch.nn.Linear(hidden, hidden), torch.nn.ReLU(),
+                                  torch.nn.Linear(hidden, n_classes))
+        opt = torch.optim.Adam(net.parameters(), 3e-3, weight_decay=1e-4)
+        loss_f = torch.nn.CrossEntropyLoss(weight=weight)
+        for _ in range(epochs):
+            perm = torch.randperm(len(X))
+            for i in range(0, len(X), 256):
+                b = perm[i:i + 256]
+                opt.zero_grad()
+                loss_f(net(X[b]), Y[b]).backward()
+                opt.step()
+        nets.append([t.detach().numpy().copy() for t in net.parameters()])
+    # torch Linear stores (out, in): the head multiplies (in, out)
+    w0, b0, w1, b1, w2, b2 = (np.stack([n[i] for n in nets]) for i in range(6))
+    return MlpHead(w0=w0.transpose(0, 2, 1), b0=b0, w1=w1.transpose(0, 2, 1), b1=b1,
+                   w2=w2.transpose(0, 2, 1), b2=b2)
+
+
 def train_classical(args: argparse.Namespace) -> int:
     from collections import Counter
 
     from cell.vision.detect_classical import ClassicalConfig, ClassicalDetector
 
-    X: list[np.ndarray] = []
-    Y: list[str] = []
-    for k, sc in enumerate(args.scenario):
-        for s in range(args.seeds):
-            x, y = collect_classical(args.source, sc, 1000 + 17 * s + k, args.seconds, args.step)
-            X += x
-            Y += y
-            print(f"{sc} seed {1000 + 17 * s + k}: {len(x)} samples", flush=True)
-    print("classes:", dict(Counter(Y)))
-    det = ClassicalDetector(ClassicalConfig(model="none"))
-    det.fit(np.array(X), Y)
     out = Path(args.out or MODELS / "classical-sim.npz")
+    if args.head_only:
+        det = ClassicalDetector(ClassicalConfig(model=str(out)))
+        assert det.X is not None and det.y is not None
+        print(f"{out}: {len(det.y)} examples, learning the head again", flush=True)
+    else:
+        X: list[np.ndarray] = []
+        Y: list[str] = []
+        for k, sc in enumerate(args.scenario):
+            for s in range(args.seeds):
+                x, y = collect_classical(args.source, sc, 1000 + 17 * s + k, args.seconds, args.step)
+                X += x
+                Y += y
+                print(f"{sc} seed {1000 + 17 * s + k}: {len(x)} samples", flush=True)
+        print("classes:", dict(Counter(Y)))
+        det = ClassicalDetector(ClassicalConfig(model="none"))
+        det.fit(np.array(X), Y)
+    if not args.no_head:
+        try:
+            # the head learns from the examples as stored (float16), so it sees what the
+            # detector's nearest-example distance sees
+            det.set_head(train_head(det.X.astype(np.float16).astype(np.float32), det.y,
+                                    len(det.names), members=args.members))
+        except ImportError:
+            print("PyTorch is needed to learn the head (pip install torch==2.13.0, CPU), "
+                  "or pass --no-head for a nearest-neighbour model", file=sys.stderr)
+            return 2
     write_atomic(out, det.save)
-    print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB, {len(Y)} samples)")
+    print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB, {len(det.y)} samples, "
+          f"{'head of %d networks' % args.members if det.head is not None else 'no head'})")
     return 0
 
 
@@ -148,6 +205,10 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--seconds", type=float, default=60.0)
     c.add_argument("--step", type=int, default=3, help="use every Nth frame")
     c.add_argument("--out", default="")
+    c.add_argument("--head-only", action="store_true",
+                   help="keep the model's examples, learn only its head again")
+    c.add_argument("--no-head", action="store_true", help="classify by nearest neighbours")
+    c.add_argument("--members", type=int, default=5, help="networks in the head's ensemble")
     c.set_defaults(func=train_classical)
     y = sub.add_parser("yolo", help="train the tiny YOLOv8-layout model and export ONNX")
     y.add_argument("--scenario", action="append", default=None)

@@ -12,11 +12,15 @@ recognised objects of different classes; a round object on top of such a pile (f
 carton) is first looked for as a circle and carved out whole.  The belt model compares each pixel with the
 belt's local colour range, so sharp static edges beside the belt (rails) stay belt.
 
-Classification: a k-nearest-neighbour vote over standardised features (saturation-weighted
-hue histogram, colour means, lightness spread, aspect ratio, solidity, extent,
-circularity, area) learnt from labelled examples (``fit``; ``tools/train_detector.py
---classical`` learns them from simulator frames) and stored as ``.npz``.  Without a model
-every blob is ``other``.
+Classification: standardised features (saturation-weighted hue histogram, colour means,
+lightness spread, aspect ratio, solidity, extent, circularity, area, lightness profiles)
+learnt from labelled examples (``fit``; ``tools/train_detector.py classical`` learns them
+from simulator frames) and stored as ``.npz``.  The class comes from the model's learnt
+head (an ensemble of small two-layer networks, evaluated here in numpy) when it has one,
+else from a k-nearest-neighbour vote; the distance to the nearest learnt example always
+comes from the examples (it is what tells a pile from one object), and a blob unlike every
+example is classified by the neighbour vote, whose split confidence says so.  Without a model every
+blob is ``other``.
 """
 from __future__ import annotations
 
@@ -89,6 +93,40 @@ def _odd(n: int) -> int:
     return max(1, n | 1)
 
 
+@dataclass(frozen=True)
+class MlpHead:
+    """An ensemble of two-hidden-layer ReLU networks on the standardised features; the class
+    probabilities are the members' mean softmax (averaging steadies the confidence that the
+    policy's pick threshold reads).  Weights are stacked over members: ``w0`` (E, F, H),
+    ``b0`` (E, H), ``w1`` (E, H, H), ``b1`` (E, H), ``w2`` (E, H, C), ``b2`` (E, C)."""
+
+    w0: np.ndarray
+    b0: np.ndarray
+    w1: np.ndarray
+    b1: np.ndarray
+    w2: np.ndarray
+    b2: np.ndarray
+
+    KEYS = ("w0", "b0", "w1", "b1", "w2", "b2")
+
+    def proba(self, z: np.ndarray) -> np.ndarray:
+        """Class probabilities (C,) for one standardised feature vector (F,)."""
+        h = np.maximum(np.einsum("f,efh->eh", z, self.w0) + self.b0, 0.0)
+        h = np.maximum(np.einsum("eh,ehk->ek", h, self.w1) + self.b1, 0.0)
+        o = np.einsum("eh,ehc->ec", h, self.w2) + self.b2
+        o = np.exp(o - o.max(axis=1, keepdims=True))
+        return (o / o.sum(axis=1, keepdims=True)).mean(axis=0)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f"head_{k}": getattr(self, k).astype(np.float32) for k in self.KEYS}
+
+    @classmethod
+    def from_npz(cls, z: "np.lib.npyio.NpzFile") -> "MlpHead | None":
+        if "head_w0" not in z.files:
+            return None
+        return cls(**{k: z[f"head_{k}"].astype(np.float32) for k in cls.KEYS})
+
+
 class ClassicalDetector:
     def __init__(self, cfg: ClassicalConfig = ClassicalConfig(),
                  names: tuple[str, ...] = LABELS) -> None:
@@ -110,6 +148,7 @@ class ClassicalDetector:
         self.y: np.ndarray | None = None
         self.mu = np.zeros(0, np.float32)
         self.sd = np.ones(0, np.float32)
+        self.head: MlpHead | None = None
         path = cfg.model or (str(DEFAULT_MODEL) if DEFAULT_MODEL.exists() else "")
         if path and path != "none":
             self.load(path)
@@ -127,12 +166,22 @@ class ClassicalDetector:
                 names.append(n)
         self.names = tuple(names)
         self.y = np.array([names.index(n) for n in lab], np.int64)
+        self.head = None  # a head learnt on other examples would misread these
+
+    def set_head(self, head: MlpHead) -> None:
+        """Classify with ``head`` (learnt on this model's standardised examples)."""
+        assert self.X is not None
+        if head.w0.shape[1] != self.X.shape[1] or head.w2.shape[2] != len(self.names):
+            raise ValueError(f"head for {head.w0.shape[1]} features and {head.w2.shape[2]} "
+                             f"classes; the model has {self.X.shape[1]} and {len(self.names)}")
+        self.head = head
 
     def save(self, path: str | os.PathLike[str] | BinaryIO) -> None:
         """The learnt model as ``.npz`` (a path, or an open binary file)."""
         assert self.X is not None and self.y is not None
+        head = self.head.arrays() if self.head is not None else {}
         np.savez_compressed(path, X=self.X.astype(np.float16), y=self.y, mu=self.mu,
-                            sd=self.sd, names=np.array(self.names))
+                            sd=self.sd, names=np.array(self.names), **head)
 
     def load(self, path: str | os.PathLike[str]) -> None:
         z = np.load(path)
@@ -144,6 +193,13 @@ class ClassicalDetector:
         self.y = z["y"]
         self.mu, self.sd = z["mu"], z["sd"]
         self.names = tuple(str(n) for n in z["names"])
+        head = MlpHead.from_npz(z)
+        if head is not None:
+            try:
+                self.set_head(head)  # its shape must fit the examples it was learnt on
+            except ValueError as e:
+                raise ValueError(f"{path}: {e}; learn it again "
+                                 "(tools/train_detector.py classical --head-only)") from None
 
     def classify(self, f: np.ndarray) -> tuple[int, float]:
         """(class id, confidence) for one feature vector."""
@@ -156,8 +212,15 @@ class ClassicalDetector:
             return (self.names.index("other") if "other" in self.names else 0), 0.5, 0.0
         z = (f - self.mu) / self.sd
         d = np.einsum("ij,ij->i", self.X - z, self.X - z)
+        dist = float(np.sqrt(d.min()))
+        if self.head is not None and dist <= self.cfg.novel_dist:
+            p = self.head.proba(z.astype(np.float32))
+            cid = int(np.argmax(p))
+            return cid, float(p[cid]), dist
+        # Unlike every example (a pile, a half-covered object): the head never learnt such
+        # blobs and would name them confidently; the neighbours' split vote says "unsure".
         cid, conf = self._vote(d)
-        return cid, conf, float(np.sqrt(d.min()))
+        return cid, conf, dist
 
     def _vote(self, d: np.ndarray) -> tuple[int, float]:
         assert self.y is not None

@@ -207,3 +207,72 @@ def test_a_round_object_on_a_pile_is_carved_out_whole():
     assert [g[0] for g in got] == ["carton", "fruit"], got
     assert got[1][1:3] == pytest.approx((430, 250), abs=3)
     assert got[1][3] == pytest.approx(90, abs=6)  # the whole fruit, not the piece a line cut
+
+
+def _head_for(n_features: int, n_classes: int, favour: int, members: int = 2):
+    """A head whose every member answers ``favour`` whatever the features (a bias only)."""
+    from cell.vision.detect_classical import MlpHead
+
+    h = 4
+    b2 = np.zeros((members, n_classes), np.float32)
+    b2[:, favour] = 10.0
+    return MlpHead(w0=np.zeros((members, n_features, h), np.float32), b0=np.zeros((members, h), np.float32),
+                   w1=np.zeros((members, h, h), np.float32), b1=np.zeros((members, h), np.float32),
+                   w2=np.zeros((members, h, n_classes), np.float32), b2=b2)
+
+
+def test_a_learnt_head_classifies_and_the_examples_still_measure_novelty(tmp_path):
+    det = detector()
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(40, 39)).astype(np.float32)
+    X[20:] += 4.0  # fruit examples lie apart from the cartons
+    det.fit(X, ["carton"] * 20 + ["fruit"] * 20)
+    f = X[0]
+    cid_knn, _, d_knn = det.classify_d(f)
+    assert det.names[cid_knn] == "carton"
+    other = det.names.index("fruit")
+    det.set_head(_head_for(39, len(det.names), other))
+    cid, conf, d = det.classify_d(f)
+    assert det.names[cid] == "fruit" and conf > 0.99
+    assert d == pytest.approx(d_knn)  # novelty is the distance to the examples, head or not
+    far = X[:20].mean(axis=0) - 30.0  # unlike every example (a pile): the neighbours decide
+    cid_far, _, d_far = det.classify_d(far)
+    assert d_far > det.cfg.novel_dist and det.names[cid_far] != "fruit"
+    path = tmp_path / "m.npz"
+    det.save(path)
+    det2 = ClassicalDetector(ClassicalConfig(model=str(path)))
+    assert det2.head is not None and det2.names[det2.classify(f)[0]] == "fruit"
+    det2.fit(X, ["carton"] * 40)  # new examples: the old head no longer fits them
+    assert det2.head is None and det2.names[det2.classify(f)[0]] == "carton"
+
+
+def test_a_head_of_the_wrong_shape_is_refused(tmp_path):
+    det = detector()
+    det.fit(np.random.default_rng(1).normal(size=(10, 39)).astype(np.float32), ["bag"] * 10)
+    with pytest.raises(ValueError, match="classes"):
+        det.set_head(_head_for(39, len(det.names) + 1, 0))
+    det.head = _head_for(39, len(det.names) + 1, 0)  # a file written by a mismatched trainer
+    path = tmp_path / "bad.npz"
+    det.save(path)
+    with pytest.raises(ValueError, match=r"bad.npz: head for 39 features.*--head-only"):
+        ClassicalDetector(ClassicalConfig(model=str(path)))
+
+
+def test_the_training_tool_learns_a_head_that_separates_the_examples(tmp_path):
+    pytest.importorskip("torch")  # the offline training extra ('.[train]'); the cell needs only numpy
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "train_detector", Path(__file__).resolve().parents[2] / "tools" / "train_detector.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(200, 39)).astype(np.float32)
+    y = np.r_[np.zeros(180, np.int64), np.ones(20, np.int64)]  # a rare second class
+    X[180:, :5] += 3.0
+    head = tool.train_head(X, y, n_classes=3, members=2, hidden=16, epochs=150)
+    p = np.array([head.proba(x) for x in X])
+    assert p.shape == (200, 3) and np.allclose(p.sum(axis=1), 1.0, atol=1e-5)
+    assert (p.argmax(axis=1) == y).mean() >= 0.97
+    assert p[180:, 1].mean() > 0.8  # the rare class is not outvoted
