@@ -19,6 +19,7 @@ from cell.io.devices import DeviceSpec, ModbusIO, build_modbus_devices
 from cell.io.modbus import BusSpec
 from cell.io.robot import RobotDriver
 from cell.kin.fromconfig import limits_from, workspace_from
+from cell.vision.cli import make_detector
 
 
 def vision_parts(cfg: Config, calibration: Any) -> tuple[Any, Any]:
@@ -51,27 +52,11 @@ def build_vision(cfg: Config, calibration: Any, source_spec: str) -> Any:
     fcfg, plane = vision_parts(cfg, calibration)
     wcfg = WorkerConfig(source_factory=functools.partial(open_source, source_spec,
                                                          cam.latency_ms if cam else 0.0),
-                        detector_factory=functools.partial(make_detector_by_name, cfg.vision.detector,
-                                                           cfg.vision.model, cfg.vision.threads),
+                        detector_factory=functools.partial(make_detector, cfg.vision.detector,
+                                                           cfg.vision.model, cfg.vision.labels,
+                                                           cfg.vision.threads),
                         pixel_to_plane=plane, filter=fcfg, threads=cfg.vision.threads)
     return VisionSupervisor(wcfg, SupervisorConfig())
-
-
-def make_detector_by_name(kind: str, model: str = "", threads: int = 1) -> Any:
-    """A detector as ``vision.detector`` names it (module-level: picklable for the worker)."""
-    if kind == "onnx":
-        from cell.vision.detect_onnx import OnnxDetector
-
-        return OnnxDetector(model or default_onnx_model(), intra_threads=max(1, threads))
-    from cell.vision.detect_classical import ClassicalDetector
-
-    return ClassicalDetector()
-
-
-def default_onnx_model() -> str:
-    import importlib.resources as ir
-
-    return str(ir.files("cell.vision") / "models" / "sim-yolo.onnx")
 
 
 class BeltSpeedMeter:

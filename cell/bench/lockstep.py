@@ -18,10 +18,11 @@ from cell.control import Controller
 from cell.image import (Command, CommandKind, Detection, Health, InputImage, OutputImage, RobotIn, RobotOp,
                         SafetyIn, VisionIn)
 from cell.kin.fromconfig import workspace_from
-from cell.live import BeltSpeedMeter, make_detector_by_name, vision_parts
+from cell.live import BeltSpeedMeter, vision_parts
 from cell.sim.lockstep_world import LockstepPlant
 from cell.sim.scenario import Scenario
 from cell.track.planner import TrackingPlanner
+from cell.vision.cli import make_detector
 
 MS = 1_000_000
 
@@ -76,7 +77,7 @@ class InlineVision:
     def __init__(self, cfg: Config, calibration: Any, detector: str, processing_ms: float):
         from cell.vision.filter import TargetFilter
 
-        self.detector = make_detector_by_name(detector, cfg.vision.model, cfg.vision.threads)
+        self.detector = make_detector(detector, cfg.vision.model, cfg.vision.labels, cfg.vision.threads)
         fcfg, plane = vision_parts(cfg, calibration)
         self.filter = TargetFilter(fcfg, plane)
         self.delay_ns = int(processing_ms * MS)
