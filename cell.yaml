@@ -95,6 +95,7 @@ policy:
   retries: 0                 # re-try a failed pick while the object is in the window
   unknown: skip              # unknown or low-confidence objects: skip | reject
   min_confidence: 0.9        # class confidence (vote over all views) needed to pick: split votes fill wrong bins
+                             # (the classical detector; the shipped ONNX model scores lower: 0.5)
   reject_bin: ""
   max_targets: 64
   duplicate_mm: 55

@@ -19,7 +19,7 @@ def make_detector(kind: str, model: str = "", labels: str = "", threads: int = 1
         from cell.vision.detect_onnx import OnnxDetector
 
         return OnnxDetector(model or DEFAULT_ONNX, labels=labels or None,
-                            intra_threads=threads, inter_threads=1, conf_thres=conf)
+                            intra_threads=threads, inter_threads=1, conf_thres=conf, refine=True)
     raise ValueError(f"unknown detector {kind!r}")
 
 

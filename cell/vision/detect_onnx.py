@@ -188,6 +188,7 @@ class OnnxDetector:
         labels: str | os.PathLike[str] | tuple[str, ...] | None = None,
         label_map: dict[str, str] | None = None,
         max_det: int = 300,
+        refine: bool = False,
     ) -> None:
         import onnxruntime as ort  # only the ONNX path needs it
 
@@ -224,6 +225,13 @@ class OnnxDetector:
         self.iou_thres = float(iou_thres)
         self.max_det = int(max_det)
         self.last_times = StageTimes()
+        # Axis-aligned boxes carry no orientation; the refiner finds each object's turned
+        # rectangle in its box (see cell.vision.refine).
+        self.refiner = None
+        if refine:
+            from cell.vision.refine import BoxRefiner
+
+            self.refiner = BoxRefiner()
 
     def _name(self, cid: int) -> str:
         return self.names[cid] if 0 <= cid < len(self.names) else f"class{cid}"
@@ -249,6 +257,8 @@ class OnnxDetector:
             from_box(*map(float, fb[k]), self._name(int(ids[i])), float(scores[i]), int(ids[i]))
             for k, i in enumerate(keep)
         ]
+        if self.refiner is not None:
+            dets = self.refiner.refine(frame_bgr, dets)
         t3 = time.perf_counter_ns()
         self.last_times = StageTimes(pre_ns=t1 - t0, infer_ns=t2 - t1, post_ns=t3 - t2)
         return dets
