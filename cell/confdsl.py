@@ -59,7 +59,11 @@ def load_node(path: Path | str, problems: Problems, text: str | None = None) -> 
     try:
         source = path.read_text(encoding="utf-8") if text is None else text
     except OSError as exc:
-        problems.items.append(Problem(str(path), 1, 1, "(file)", f"cannot read: {exc.strerror}"))
+        # A relative path is read from the current folder: say which file that was, so a
+        # command started in the wrong folder is recognised at once.
+        where = f" (looked for {path.resolve()})" if not path.is_absolute() else ""
+        problems.items.append(Problem(str(path), 1, 1, "(file)", f"cannot read: {exc.strerror}{where}; "
+                                      "run where the file is, or give its path"))
         return None
     try:
         node = yaml.compose(source, Loader=yaml.SafeLoader)

@@ -18,3 +18,12 @@ def test_unreadable_scenario_file_is_one_problem(tmp_path, capsys) -> None:  # n
     out = capsys.readouterr()
     text = out.out + out.err
     assert "mine.yaml:2" in text and "YAML syntax error" in text and "required section" not in text
+
+
+def test_a_command_started_without_cell_yaml_says_where_it_looked(tmp_path, monkeypatch, capsys) -> None:  # noqa: ANN001
+    monkeypatch.chdir(tmp_path)
+    assert main(["check"]) != 0
+    err = capsys.readouterr()
+    text = err.out + err.err
+    assert "cell.yaml" in text and str(tmp_path / "cell.yaml") in text and "give its path" in text
+    assert "Traceback" not in text
