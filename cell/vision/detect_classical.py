@@ -27,9 +27,10 @@ from __future__ import annotations
 import math
 import os
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, ClassVar
 
 import cv2
 import numpy as np
@@ -107,7 +108,21 @@ class MlpHead:
     w2: np.ndarray
     b2: np.ndarray
 
-    KEYS = ("w0", "b0", "w1", "b1", "w2", "b2")
+    KEYS: ClassVar[tuple[str, ...]] = ("w0", "b0", "w1", "b1", "w2", "b2")
+
+    def check(self) -> None:
+        """ValueError unless the stacked weights fit one another (members, sizes)."""
+        if self.w0.ndim != 3:
+            raise ValueError(f"head layer w0 has shape {self.w0.shape}, not (members, features, hidden)")
+        e, _, h = self.w0.shape
+        c = self.w2.shape[-1] if self.w2.ndim == 3 else 0
+        if e < 1 or h < 1 or c < 1:
+            raise ValueError(f"head of {e} members, {h} hidden units and {c} classes is empty")
+        want = {"b0": (e, h), "w1": (e, h, h), "b1": (e, h), "w2": (e, h, c), "b2": (e, c)}
+        for k, shape in want.items():
+            if getattr(self, k).shape != shape:
+                raise ValueError(f"head layer {k} has shape {getattr(self, k).shape}, "
+                                 f"expected {shape} (the head's layers do not fit together)")
 
     def proba(self, z: np.ndarray) -> np.ndarray:
         """Class probabilities (C,) for one standardised feature vector (F,)."""
@@ -122,8 +137,12 @@ class MlpHead:
 
     @classmethod
     def from_npz(cls, z: "np.lib.npyio.NpzFile") -> "MlpHead | None":
-        if "head_w0" not in z.files:
+        present = [k for k in cls.KEYS if f"head_{k}" in z.files]
+        if not present:
             return None
+        if len(present) < len(cls.KEYS):
+            missing = [f"head_{k}" for k in cls.KEYS if k not in present]
+            raise ValueError(f"an incomplete head (missing {', '.join(missing)})")
         return cls(**{k: z[f"head_{k}"].astype(np.float32) for k in cls.KEYS})
 
 
@@ -171,6 +190,7 @@ class ClassicalDetector:
     def set_head(self, head: MlpHead) -> None:
         """Classify with ``head`` (learnt on this model's standardised examples)."""
         assert self.X is not None
+        head.check()
         if head.w0.shape[1] != self.X.shape[1] or head.w2.shape[2] != len(self.names):
             raise ValueError(f"head for {head.w0.shape[1]} features and {head.w2.shape[2]} "
                              f"classes; the model has {self.X.shape[1]} and {len(self.names)}")
@@ -184,16 +204,31 @@ class ClassicalDetector:
                             sd=self.sd, names=np.array(self.names), **head)
 
     def load(self, path: str | os.PathLike[str]) -> None:
-        z = np.load(path)
-        if z["X"].shape[1] != N_FEATURES:
-            raise ValueError(f"{path}: feature model for {z['X'].shape[1]} features, this "
-                             f"detector computes {N_FEATURES}; retrain it "
-                             "(tools/train_detector.py classical)")
-        self.X = z["X"].astype(np.float32)
-        self.y = z["y"]
-        self.mu, self.sd = z["mu"], z["sd"]
-        self.names = tuple(str(n) for n in z["names"])
-        head = MlpHead.from_npz(z)
+        """Read a model written by :meth:`save`; a file that is not one is a ValueError that
+        names it and says how to make a good one."""
+        retrain = "retrain it (tools/train_detector.py classical)"
+        try:
+            z = np.load(path, allow_pickle=False)
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ValueError("a single array, not an .npz archive")
+            missing = [k for k in ("X", "y", "mu", "sd", "names") if k not in z.files]
+            if missing:
+                raise ValueError(f"missing {', '.join(missing)}")
+            X, y, mu, sd = z["X"], z["y"], z["mu"], z["sd"]
+            names = tuple(str(n) for n in z["names"])
+            head = MlpHead.from_npz(z)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+            raise ValueError(f"{path}: not a classical feature model ({e}); {retrain}") from None
+        if X.ndim != 2 or X.shape[1] != N_FEATURES:
+            raise ValueError(f"{path}: feature model for {X.shape[1:] or 'no'} features, this "
+                             f"detector computes {N_FEATURES}; {retrain}")
+        if y.shape != (len(X),) or mu.shape != (N_FEATURES,) or sd.shape != (N_FEATURES,) \
+                or (len(y) and (y.min() < 0 or y.max() >= len(names))):
+            raise ValueError(f"{path}: examples, labels and scales do not fit together; {retrain}")
+        self.X = X.astype(np.float32)
+        self.y = y
+        self.mu, self.sd = mu, sd
+        self.names = names
         if head is not None:
             try:
                 self.set_head(head)  # its shape must fit the examples it was learnt on

@@ -276,3 +276,43 @@ def test_the_training_tool_learns_a_head_that_separates_the_examples(tmp_path):
     assert p.shape == (200, 3) and np.allclose(p.sum(axis=1), 1.0, atol=1e-5)
     assert (p.argmax(axis=1) == y).mean() >= 0.97
     assert p[180:, 1].mean() > 0.8  # the rare class is not outvoted
+
+
+def _model_file(tmp_path, **change):
+    det = detector()
+    det.fit(np.random.default_rng(2).normal(size=(12, 39)).astype(np.float32), ["bag"] * 6 + ["carton"] * 6)
+    det.set_head(_head_for(39, len(det.names), 0))
+    path = tmp_path / "m.npz"
+    det.save(path)
+    z = dict(np.load(path))
+    for k, v in change.items():
+        if v is None:
+            z.pop(k)
+        else:
+            z[k] = v
+    np.savez(path, **z)
+    return path
+
+
+@pytest.mark.parametrize("change, says", [
+    ({"X": None}, "missing X"),
+    ({"head_b1": None}, "incomplete head (missing head_b1)"),
+    ({"head_w1": np.zeros((2, 4, 5), np.float32)}, "head layer w1 has shape (2, 4, 5), expected (2, 4, 4)"),
+    ({"y": np.full(12, 99)}, "labels and scales do not fit"),
+    ({"mu": np.zeros(7, np.float32)}, "labels and scales do not fit"),
+])
+def test_a_damaged_model_file_is_named_with_what_is_wrong(tmp_path, change, says):
+    path = _model_file(tmp_path, **change)
+    with pytest.raises(ValueError) as e:
+        ClassicalDetector(ClassicalConfig(model=str(path)))
+    assert str(path) in str(e.value) and says in str(e.value) and "train_detector.py" in str(e.value)
+
+
+@pytest.mark.parametrize("content", [b"not a model\n", b"", b"PK\x03\x04 truncated"])
+def test_a_file_that_is_no_model_at_all_is_a_named_error(tmp_path, content):
+    path = tmp_path / "junk.npz"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=r"junk.npz: not a classical feature model .*retrain it"):
+        ClassicalDetector(ClassicalConfig(model=str(path)))
+    with pytest.raises(ValueError, match="not a classical feature model"):
+        ClassicalDetector(ClassicalConfig(model=str(tmp_path / "absent.npz")))
