@@ -27,7 +27,6 @@ class RefineConfig:
     # object touching a neighbour shows as one blob running out of the box, and is refused
     min_fill: float = 0.35  # the outline must cover this much of the box …
     min_inside: float = 0.85  # … and lie this much inside the enlarged box
-    centroid_labels: tuple[str, ...] = ("bag",)  # irregular outline: centre = area centroid
 
 
 class BoxRefiner:
@@ -72,7 +71,7 @@ class BoxRefiner:
             return d  # no clear single outline (a pile, touching objects): the box is all we know
         pts = cv2.findNonZero((lab == k).astype(np.uint8))
         (cx, cy), size, ang = cv2.minAreaRect(pts)
-        if d.label in cfg.centroid_labels:  # as the classical detector does
+        if d.label in self._fg.cfg.centroid_labels:  # irregular (bag): area centroid, as classical
             cx, cy = float(cents[k, 0]), float(cents[k, 1])
         return from_min_area_rect(((cx + ox, cy + oy), size, ang), d.label, d.confidence,
                                   d.class_id, box=d.box)

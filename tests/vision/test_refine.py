@@ -56,3 +56,13 @@ def test_an_object_touching_a_neighbour_keeps_its_box():
     draw(img, ((420.0, 330.0), (120.0, 80.0), 0.0), (60, 60, 170))  # a carton pressed against it
     raw = from_box(*box_of(bottle), "plastic_bottle", 0.8, 0)
     assert BoxRefiner().refine(img, [raw]) == [raw]  # one blob running out of the box: not its outline
+
+
+def test_a_bag_is_placed_at_its_area_centroid_a_carton_at_its_box_centre():
+    img = belt()
+    tri = np.array([[300, 200], [500, 200], [300, 400]], np.int32)  # centroid a third in from the corner
+    cv2.fillConvexPoly(img, tri, (200, 200, 200))
+    box = (300.0, 200.0, 500.0, 400.0)
+    bag, carton = BoxRefiner().refine(img, [from_box(*box, "bag", 0.9, 4), from_box(*box, "carton", 0.9, 3)])
+    assert (bag.cx, bag.cy) == pytest.approx((366.7, 266.7), abs=3)
+    assert abs(carton.cx - bag.cx) > 10  # the turned rectangle's centre is elsewhere
