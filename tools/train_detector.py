@@ -163,7 +163,11 @@ def train_classical(args: argparse.Namespace) -> int:
 
     out = Path(args.out or MODELS / "classical-sim.npz")
     if args.head_only:
-        det = ClassicalDetector(ClassicalConfig(model=str(out)))
+        try:
+            det = ClassicalDetector(ClassicalConfig(model=str(out)))
+        except ValueError as e:
+            print(e, file=sys.stderr)
+            return 2
         assert det.X is not None and det.y is not None
         print(f"{out}: {len(det.y)} examples, learning the head again", flush=True)
     else:
@@ -221,6 +225,14 @@ def main(argv: list[str] | None = None) -> int:
                    "wrote (var/<model>.pt): training time on a shared host adds up")
     y.set_defaults(func=train_yolo)
     args = p.parse_args(argv)
+    if args.what == "classical":
+        if args.head_only and args.no_head:
+            p.error("--head-only learns the head, --no-head drops it: give one of them")
+        if args.members < 1:
+            p.error(f"--members {args.members}: the head needs at least 1 network")
+        if args.head_only and not Path(args.out or MODELS / "classical-sim.npz").is_file():
+            p.error(f"--head-only: no model at {args.out or MODELS / 'classical-sim.npz'} to learn "
+                    "a head for; train the whole model first (without --head-only)")
     if getattr(args, "scenario", None) is None:
         # dense: many touching objects, so the split parts are learnt too (classical)
         args.scenario = (["paper-clean", "paper-complex", "dense"] if args.what == "classical"

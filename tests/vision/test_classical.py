@@ -258,8 +258,7 @@ def test_a_head_of_the_wrong_shape_is_refused(tmp_path):
         ClassicalDetector(ClassicalConfig(model=str(path)))
 
 
-def test_the_training_tool_learns_a_head_that_separates_the_examples(tmp_path):
-    pytest.importorskip("torch")  # the offline training extra ('.[train]'); the cell needs only numpy
+def _training_tool():
     import importlib.util
     from pathlib import Path
 
@@ -267,6 +266,24 @@ def test_the_training_tool_learns_a_head_that_separates_the_examples(tmp_path):
         "train_detector", Path(__file__).resolve().parents[2] / "tools" / "train_detector.py")
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
+    return tool
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--head-only", "--no-head"], "give one of them"),
+    (["--members", "0"], "at least 1 network"),
+    (["--head-only", "--out", "{tmp}/none.npz"], "no model at {tmp}/none.npz"),
+])
+def test_the_training_tool_refuses_contradictory_options(tmp_path, capsys, argv, says):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    with pytest.raises(SystemExit) as e:
+        _training_tool().main(["classical", *argv])
+    assert e.value.code == 2 and says.replace("{tmp}", str(tmp_path)) in capsys.readouterr().err
+
+
+def test_the_training_tool_learns_a_head_that_separates_the_examples(tmp_path):
+    pytest.importorskip("torch")  # the offline training extra ('.[train]'); the cell needs only numpy
+    tool = _training_tool()
     rng = np.random.default_rng(3)
     X = rng.normal(size=(200, 39)).astype(np.float32)
     y = np.r_[np.zeros(180, np.int64), np.ones(20, np.int64)]  # a rare second class
