@@ -19,7 +19,7 @@ from cell.io.devices import DeviceSpec, ModbusIO, build_modbus_devices
 from cell.io.modbus import BusSpec
 from cell.io.robot import RobotDriver
 from cell.kin.fromconfig import limits_from, workspace_from
-from cell.vision.cli import make_detector
+from cell.vision.detectors import make_detector
 
 
 def vision_parts(cfg: Config, calibration: Any) -> tuple[Any, Any]:

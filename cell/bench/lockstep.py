@@ -22,7 +22,7 @@ from cell.live import BeltSpeedMeter, vision_parts
 from cell.sim.lockstep_world import LockstepPlant
 from cell.sim.scenario import Scenario
 from cell.track.planner import TrackingPlanner
-from cell.vision.cli import make_detector
+from cell.vision.detectors import make_detector
 
 MS = 1_000_000
 

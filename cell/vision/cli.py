@@ -2,25 +2,8 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-MODELS = Path(__file__).with_name("models")
-DEFAULT_ONNX = MODELS / "sim-yolo.onnx"
-
-
-def make_detector(kind: str, model: str = "", labels: str = "", threads: int = 1,
-                  conf: float = 0.25):  # -> Detector
-    """The detector named in ``cell.yaml`` (``vision.detector``)."""
-    if kind == "classical":
-        from cell.vision.detect_classical import ClassicalConfig, ClassicalDetector
-
-        return ClassicalDetector(ClassicalConfig(model=model))
-    if kind == "onnx":
-        from cell.vision.detect_onnx import OnnxDetector
-
-        return OnnxDetector(model or DEFAULT_ONNX, labels=labels or None,
-                            intra_threads=threads, inter_threads=1, conf_thres=conf, refine=True)
-    raise ValueError(f"unknown detector {kind!r}")
+from cell.vision.detectors import make_detector
 
 
 def make_feed(source: str, scenario: str, seed: int | None = None):  # -> Feed

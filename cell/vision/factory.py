@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cell.vision.cli import make_detector
+from cell.vision.detectors import make_detector
 from cell.vision.filter import FilterConfig, PixelToPlane
 from cell.vision.source import open_source
 from cell.vision.worker import WorkerConfig

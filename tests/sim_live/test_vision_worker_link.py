@@ -8,7 +8,7 @@ import numpy as np
 
 from cell.image import Health
 from cell.sim.frame_link import FrameServer, format_address
-from cell.vision.cli import make_detector
+from cell.vision.detectors import make_detector
 from cell.vision.planemap import Homography
 from cell.vision.source_net import open_net_source
 from cell.vision.worker import VisionSupervisor, WorkerConfig

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from cell.vision.cli import DEFAULT_ONNX, make_detector
+from cell.vision.detectors import DEFAULT_ONNX, make_detector
 from cell.vision.detect_classical import DEFAULT_MODEL
 
 
