@@ -355,8 +355,5 @@ class Controller:
 
 
 def _command_latency_ms(cfg: Config) -> float:
-    """A move written in a scan reaches the robot after the server's reply delay, and after
-    the poll that may hold the one connection (at 40 Hz and 10 ms, 40 % of the time, half a
-    delay left on average): about a quarter of one more delay."""
-    rdev = next((d for d in cfg.devices.values() if isinstance(d, RobotSpec)), None)
-    return 12.5 if rdev is None else 1.25 * rdev.reply_delay_ms
+    rdev = cfg.device(RobotSpec)
+    return 12.5 if rdev is None else rdev.command_latency_ms

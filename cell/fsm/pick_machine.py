@@ -28,7 +28,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 from typing import Protocol
 
@@ -85,6 +85,8 @@ class ScriptMove(Protocol):
     def straight(self) -> bool: ...
     @property
     def halt_after_s(self) -> float | None: ...
+    @property
+    def wait(self) -> bool: ...  # w1: the robot replies once the move has ended
 
 
 class PickScript(Protocol):
@@ -122,7 +124,11 @@ class PickJob:
     suction_dwell_ms: float = 200.0
     release_ms: float = 150.0
     speed_scale: float = 1.0
-    lead_ms: float = 0.0  # aim this far ahead of the object to cancel servo lag
+    # gripper: the robot-frame direction the fingers close along, and the object's width
+    # between them: the fingers straddle it with (opening - width) / 2 to spare on each side,
+    # so a tool this far off along that axis still grips (None / 0: not known)
+    grip_axis_deg: float | None = None
+    grip_width_mm: float = 0.0
     bin_name: str = ""
     bin_yaw_deg: float | None = None  # flange yaw over the bin (None: keep the grasp yaw)
     # Suction without depth sensing: the cup's height over an object is not known (a carton is
@@ -156,6 +162,10 @@ class PickTuning:
     approach_speed_pct: float = 60.0
     reach_tol_mm: float = 1.0  # position error that counts as "arrived" (finger margin is ~1-3 mm)
     grasp_tol_mm: float = 2.0
+    # fingers over the object may close with this share of their spare opening used up along
+    # the closing axis, and this far off across it (the pads are ~20 mm wide)
+    slack_share: float = 0.5
+    across_tol_mm: float = 3.0
     state_timeout_ms: float = 4000.0
     empty_below_mm: float = 8.0  # finger opening below this = nothing between the fingers
     # once held, fingers this much narrower than at the grasp = the object came out (a slipping
@@ -265,6 +275,7 @@ class PickMachine:
         """The per-pick state, as a pick starts."""
         self._last_move: tuple[float, float, float, float] | None = None
         self._sent = ""  # the state whose script move was sent last
+        self._sent_wait = False  # … as a w1 move (its reply says it ended)
         self._descent_sent = False  # the tracked descent's sequence went out
         self._ack_seen_ns = 0  # the scan that first saw every request sent acknowledged (0: not yet)
         self._halted = False  # the retreat's HALT went out
@@ -391,7 +402,7 @@ class PickMachine:
             down, t_on = self._plan_to(self._from(rb), job.grasp_z, self._approach_pct, now_ns)
             return self._send(self._trace(down, t_on, job.grasp_z, job.close_ms))
         tx, ty = job.track(rb.t_ns)
-        if abs(rb.z - job.grasp_z) < t.grasp_tol_mm and math.hypot(rb.x - tx, rb.y - ty) < t.reach_tol_mm \
+        if abs(rb.z - job.grasp_z) < t.grasp_tol_mm and self._over_object(rb.x - tx, rb.y - ty) \
                 and rb.t_ns >= job.track_from_ns:
             self._enter("touched", now_ns, rb)
         elif rb.t_ns >= job.track_from_ns and self._settled(rb, now_ns):  # (early: it waits for the object)
@@ -449,6 +460,24 @@ class PickMachine:
                                   f"vacuum reached only {inp.vacuum.pressure_kpa:.1f} kPa "
                                   f"(needs {job.weakest_kpa:g}) within {job.suction_timeout_ms:g} ms")
         return ()
+
+    def _over_object(self, dx: float, dy: float) -> bool:
+        """The tool this far (mm, robot frame) from over the object may grasp it: within the
+        reach tolerance, or, for fingers whose closing axis and spare opening are known,
+        within a share of that spare along the axis and the across tolerance across it (a
+        1 mm rule fails a trace that runs a few ms off the belt's timing: 300 mm/s × 4 ms)."""
+        job = self.job
+        assert job is not None
+        t = self.tuning
+        if math.hypot(dx, dy) < t.reach_tol_mm:
+            return True
+        if job.grip_axis_deg is None or job.grip_width_mm <= 0.0:
+            return False
+        a = math.radians(job.grip_axis_deg)
+        along = abs(dx * math.cos(a) + dy * math.sin(a))
+        across = abs(-dx * math.sin(a) + dy * math.cos(a))
+        spare = 0.5 * (job.opening_mm - job.grip_width_mm)
+        return along < max(t.reach_tol_mm, t.slack_share * spare) and across < max(t.reach_tol_mm, t.across_tol_mm)
 
     # -- planning moves to their end points (tracked jobs) ---------------------------------
     def _from(self, rb: RobotIn) -> Pose:
@@ -632,16 +661,20 @@ class PickMachine:
 
     # -- the states of a scripted job (PickJob.script) -------------------------------------
     def _scripted_move(self, inp: InputImage, now_ns: int) -> tuple[RobotCommand, ...]:
-        """Approach or descent: on a tick, send the script's move for the state; on a later
-        tick, once the robot has reached it and stopped, go on and send the next state's."""
+        """Approach or descent: on a tick, send the script's move for the state; once the
+        robot has reached it, go on and send the next state's.  A w1 move has ended when the
+        robot's reply to it is in (the reference then sends the next move at once, in the same
+        pass of its loop); a w0 move when, on a later tick, a position shows the robot there."""
         job = self.job
         assert job is not None and job.script is not None
         tick = job.script.tick(now_ns)  # every scan: the script counts its ticks in scans
         st = self.state
+        rb = inp.robot
         if self._sent != st:
             return self._send_script_move(inp, now_ns) if tick else ()
-        if tick and self._at_script_move(inp.robot):
-            self._enter(_STEP_DONE[st], now_ns, inp.robot)
+        done = rb.acked_seq >= self._seq if self._sent_wait else tick and self._at_script_move(rb)
+        if done:
+            self._enter(_STEP_DONE[st], now_ns, rb)
             return self._send_script_move(inp, now_ns)
         return ()
 
@@ -650,7 +683,7 @@ class PickMachine:
         ``actuated`` on a tick once the close time (or suction dwell) is over and it halted."""
         job = self.job
         assert job is not None and job.script is not None
-        tick = job.script.tick(now_ns)
+        job.script.tick(now_ns)  # every scan: the script counts its ticks in scans
         cmds: tuple[RobotCommand, ...] = ()
         if self._halt_at_ns and now_ns >= self._halt_at_ns:
             self._halt_at_ns = 0
@@ -659,7 +692,8 @@ class PickMachine:
         # the HALT reaches the robot a reply delay later: the lift starts from where it stood
         # still, not from a position sampled while the trace still ran
         still = self._settled(inp.robot, now_ns)  # every scan: it notes when the ack was first seen
-        if tick and now_ns - self.entered_ns >= dwell * _NS_PER_MS and not self._halt_at_ns and still:
+        # (no tick: the reference reads the position and lifts right after its HALT)
+        if now_ns - self.entered_ns >= dwell * _NS_PER_MS and not self._halt_at_ns and still:
             self._last_move = None  # lift from wherever the halt left the robot
             self._enter("actuated", now_ns)
         return cmds
@@ -669,8 +703,14 @@ class PickMachine:
         job = self.job
         assert job is not None and job.script is not None
         st = self.state
-        spec = job.script.move(st, now_ns, inp.robot)
+        rb = inp.robot
+        if self._sent_wait and self._last_move is not None:
+            # a w1 move's reply says the robot stands at its end; polls wait behind a w1 move
+            # on the one connection, so the last position sample may be from before it ended
+            rb = replace(rb, x=self._last_move[0], y=self._last_move[1], z=self._last_move[2], r=self._last_move[3])
+        spec = job.script.move(st, now_ns, rb)
         self._sent = st
+        self._sent_wait = spec is not None and bool(spec.wait)
         if spec is None or self._outside(spec.x, spec.y, spec.z, spec.r):
             return ()
         self._last_move = (spec.x, spec.y, spec.z, spec.r)
@@ -679,7 +719,7 @@ class PickMachine:
         self._halt_at_ns = now_ns + int(halt * _NS_PER_S) if halt else 0
         return (RobotCommand(RobotOp.MOVE, self._seq, spec.x, spec.y, spec.z, spec.r,
                              speed_pct=max(_MIN_SCRIPT_SPEED_PCT, min(_MAX_SPEED_PCT, spec.speed_pct)),
-                             straight=bool(spec.straight)),)
+                             straight=bool(spec.straight), wait=self._sent_wait),)
 
     def _at_script_move(self, rb: RobotIn) -> bool:
         m = self._last_move

@@ -44,6 +44,9 @@ class TrackParams:
     # to rest at each new target): the command latency of the robot link
     command_lead_s: float = 0.002
     settle_s: float = 0.020  # allowance after the approach move before descent
+    # a move written in a scan starts on the robot this much later (its server's reply delay
+    # and the poll that may hold the one connection: ``RobotSpec.command_latency_ms``)
+    command_latency_s: float = 0.0125
     travel_speed_pct: float = 100.0
     approach_speed_pct: float = 60.0
     # baseline (reference) policy

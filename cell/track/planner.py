@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from cell.config.loader import RobotSpec
 from cell.core.image import Event, InputImage
 from cell.kin.fromconfig import workspace_from
 from cell.track.movetime import TrapezoidMoveTime
@@ -40,6 +41,9 @@ def params_from_config(cfg: Any, frame: BeltFrame, **overrides: Any) -> TrackPar
         stale_ns=int(cfg.devices["encoder"].stale_ms * 1e6) if "encoder" in cfg.devices
         else 500_000_000,
     )
+    robot = cfg.device(RobotSpec)
+    if robot is not None:
+        kw["command_latency_s"] = robot.command_latency_ms / 1e3
     kw.update(overrides)
     return TrackParams(**kw)
 

@@ -570,7 +570,7 @@ class BaselinePolicy(_PolicyBase):
             rec = self.book.get(t.label)
             close = rec.close_dwell_s if rec is not None else 0.3
             choice = replace(choice, tool=GRIPPER, opening_mm=opening, grasp_axis_deg=axis,
-                             dwell_s=close)
+                             dwell_s=close, grip_width_mm=width)
         return choice
 
     def choose(self, now_ns: int, robot: Any, targets: Iterable[Target], belt: BeltTracker,
@@ -626,17 +626,17 @@ class BaselinePolicy(_PolicyBase):
             speed = p.baseline_approach_speed_pct
             if speed is None:
                 start = _xyzr(robot) if robot is not None else plan.approach
-                # the descent plus half a polling tick should last the prepare latency
+                # from this command to the trace's start: the descent, and the latency of its
+                # command and of the trace's (sent on the descent's w1 reply)
                 speed = self._speed_for(start, target, p.baseline_prepare_latency_s
-                                        - 0.5 * p.baseline_tick_ns * 1e-9)
+                                        - 2.0 * p.command_latency_s)
             return MoveSpec(*target, speed_pct=speed, wait=True)
         if stage is Stage.GRASP:  # slow trace along the belt, HALT after the close time
+            # from where the object is now (the reference's encoder reading), by the trace
+            # distance: a position sample may predate the descent's end (w1 holds the line)
             v = belt.velocity if belt is not None else plan.v_mm_s
             trace = self._trace_mm(plan.choice, v)
-            if robot is not None:
-                x, y, z, r = _xyzr(robot)
-            else:
-                x, y, z, r = self._flange_at(plan, now_ns, belt)
+            x, y, z, r = self._flange_at(plan, now_ns, belt)
             dx, dy, dz = plan.belt_map.belt_dir()
             sgn = 1.0 if v >= 0 else -1.0
             speed = 100.0 * abs(v) / self.v_max_mm_s
@@ -706,7 +706,8 @@ def pick_job_kwargs(plan: PickPlan, belt: BeltTracker | None,
         force_n=c.force_n, close_ms=c.dwell_s * 1e3, weakest_kpa=c.suction_weakest_kpa,
         suction_timeout_ms=c.suction_timeout_s * 1e3, suction_dwell_ms=c.dwell_s * 1e3,
         release_ms=c.release_s * 1e3, speed_scale=c.speed_scale,
-        lead_ms=plan.lead_ns / 1e6, bin_name=c.bin,
+        bin_name=c.bin,
+        grip_axis_deg=c.grasp_axis_deg, grip_width_mm=c.grip_width_mm,
     )
     if plan.t_last_start_ns:
         kw["window_end_ns"] = min(kw["window_end_ns"], plan.t_last_start_ns)

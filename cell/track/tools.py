@@ -38,6 +38,7 @@ class ToolChoice:
     release_s: float
     grasp_axis_deg: float | None  # gripper: robot-frame direction the fingers close along
     pick_height_mm: float
+    grip_width_mm: float = 0.0  # gripper: the object's width between the fingers (0: suction)
 
 
 _REJECT_RECIPE = RecipeView(name="reject", labels=frozenset(), tool=GRIPPER, priority=-1000)
@@ -66,6 +67,7 @@ def choose_tool(
         return None, "recipe_disabled"
     tool = SUCTION if recipe.tool == SUCTION else GRIPPER
     axis: float | None = None
+    width = 0.0
     opening = tools.max_opening_mm
     height = recipe.pick_height_mm
     if tool == GRIPPER:
@@ -92,7 +94,7 @@ def choose_tool(
         suction_strongest_kpa=recipe.suction_strongest_kpa,
         suction_timeout_s=recipe.suction_timeout_s, dwell_s=recipe.dwell_s,
         release_s=recipe.release_dwell_s, grasp_axis_deg=axis,
-        pick_height_mm=height,
+        pick_height_mm=height, grip_width_mm=width,
     ), ""
 
 

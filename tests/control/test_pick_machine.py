@@ -220,3 +220,28 @@ def test_an_object_slipping_out_is_noticed_while_the_fingers_still_close(cfg) ->
     _, planner, _ = run(cfg, [job()], hook=hook)
     o = planner.outcomes[0]
     assert o.result is PickResult.DROPPED and "lift" in o.reason
+
+
+def _trace_off_along_x(mm: float):  # noqa: ANN202
+    """The tool runs ``mm`` downstream of the object through the descent and the trace (a
+    command that reached the robot a few ms off the planned time, at belt speed)."""
+    def hook(i, now, inp, ctl):  # noqa: ANN001
+        if ctl.pick.state == PickState.DESCEND.value:
+            return replace(inp, robot=replace(inp.robot, x=inp.robot.x + mm))
+        return inp
+    return hook
+
+
+def test_fingers_grasp_within_their_spare_opening_and_not_beyond_it(cfg) -> None:
+    # 1.5 mm along the belt: beyond the 1 mm reach rule, within half the fingers' spare
+    # (70 - 60) / 2 along a closing axis on the belt, and within the across tolerance off it
+    cases = [(dict(), PickResult.TIMEOUT),
+             (dict(grip_axis_deg=0.0, grip_width_mm=60.0), PickResult.OK),
+             (dict(grip_axis_deg=180.0, grip_width_mm=60.0), PickResult.OK),
+             (dict(grip_axis_deg=0.0, grip_width_mm=68.0), PickResult.TIMEOUT),  # 1 mm spare a side
+             (dict(grip_axis_deg=90.0, grip_width_mm=68.0), PickResult.OK)]
+    for kw, want in cases:
+        _, planner, _ = run(cfg, [job(**kw)], hook=_trace_off_along_x(1.5), steps=4000)
+        assert [o.result for o in planner.outcomes] == [want], kw
+        if want is PickResult.TIMEOUT:
+            assert "mm off the object" in planner.outcomes[0].reason

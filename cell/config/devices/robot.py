@@ -18,6 +18,13 @@ class RobotSpec(DeviceSpec):
     timeout_ms: float = 500.0
     reply_delay_ms: float = 10.0  # the server answers no sooner (it sleeps after every read)
 
+    @property
+    def command_latency_ms(self) -> float:
+        """A move written in a scan reaches the robot after the server's reply delay, and after
+        the poll that may hold the one connection (at 40 Hz and 10 ms, 40 % of the time, half a
+        delay left on average): about a quarter of one more delay."""
+        return 1.25 * self.reply_delay_ms
+
 
 def load(name: str, s: Section, buses: Collection[str]) -> RobotSpec:
     spec = RobotSpec(name=name, stale_ms=read_stale_ms(s),

@@ -25,15 +25,22 @@ class FakeRobot:
         self.speed = speed  # mm/s at most, straight line
         self.queue = []  # (goal, mm/s) behind the running move
         self.acked = 0
+        self.inbox = []  # requests behind a w1 move: the one connection waits for its reply
+        self.w1 = 0  # seq of the w1 move the reply waits for (0: none)
 
     def apply(self, cmds):
-        for c in cmds:
-            self.acked = c.seq
+        self.inbox.extend(cmds)
+        while self.inbox and not self.w1:
+            c = self.inbox.pop(0)
             if c.op is RobotOp.MOVE:
                 self.queue.append(([c.x, c.y, c.z, c.r], min(self.speed, 50.0 * c.speed_pct)))
+                if c.wait:  # the server replies once the robot stands at its end
+                    self.w1 = c.seq
+                    continue
             elif c.op is RobotOp.HALT:
                 self.goal = list(self.p)
                 self.queue.clear()
+            self.acked = c.seq
 
     def step(self, dt):
         if not self._running() and self.queue:
@@ -44,6 +51,9 @@ class FakeRobot:
         self.p[:3] = [p + k * v for p, v in zip(self.p[:3], d)]
         dr = self.goal[3] - self.p[3]  # yaw turns at 100 °/s: slower than the xyz move here
         self.p[3] += max(-100.0 * dt, min(100.0 * dt, dr))
+        if self.w1 and not self.moving():
+            self.acked, self.w1 = self.w1, 0
+            self.apply(())
 
     def _running(self):
         return any(abs(g - p) > 1e-6 for g, p in zip(self.goal, self.p))
@@ -197,7 +207,7 @@ class Script:
         raise AssertionError(f"the script was asked for {state}")
 
 
-def test_a_scripted_job_sends_each_move_once_on_a_tick_and_waits_for_it():
+def test_a_scripted_job_sends_each_move_once_and_goes_on_when_its_w1_reply_is_in():
     script = Script()
     sent = []
     m, _ = run(job("gripper", script=script), sent=sent)
@@ -205,23 +215,27 @@ def test_a_scripted_job_sends_each_move_once_on_a_tick_and_waits_for_it():
     assert [a[0] for a in script.asked] == ["approach", "descend", "grasp"]  # asked once each
     moves = [(now, st, pose, c) for now, st, pose, cmds in sent for c in cmds if c.op is RobotOp.MOVE]
     ap, de, gr = moves[:3]
-    # sent as the script gave them (no rounding), each in a tick scan
-    assert (ap[3].x, ap[3].y, ap[3].z) == (100.123456, 0.5, -880.0) and not ap[3].straight
-    assert (de[3].x, de[3].z) == (100.123456, BELT_Z + 3.0)
-    assert gr[3].straight and gr[3].speed_pct == 0.1
-    assert all((now // MS) % TICK_MS == 0 for now, _, _, _ in (ap, de, gr))
-    # each next move only once the robot stood at the last one: the descent from above it
-    assert de[1] is PickState.DESCEND and math.dist(de[2][:3], (100.123456, 0.5, -880.0)) < 1.0
-    assert gr[1] is PickState.GRASP and math.dist(gr[2][:3], (100.123456, 0.5, BELT_Z + 3.0)) < 1.0
+    # sent as the script gave them (no rounding), w1 where the script says; the first on a tick
+    assert (ap[3].x, ap[3].y, ap[3].z) == (100.123456, 0.5, -880.0) and not ap[3].straight and ap[3].wait
+    assert (de[3].x, de[3].z) == (100.123456, BELT_Z + 3.0) and de[3].wait
+    assert gr[3].straight and gr[3].speed_pct == 0.1 and not gr[3].wait
+    assert (ap[0] // MS) % TICK_MS == 0
+    # each next move in the scan that reads the w1 reply to the last (the robot stood at its
+    # end then), as the reference sends it in the same pass of its loop: not on a later tick
+    acks = [(now, pose) for now, _, pose, _ in sent]
+    for prev, nxt, at in ((ap, de, (100.123456, 0.5, -880.0)), (de, gr, (100.123456, 0.5, BELT_Z + 3.0))):
+        arrived = next(now for now, pose in acks if now > prev[0] and math.dist(pose[:3], at) < 1e-6)
+        assert arrived <= nxt[0] <= arrived + 2 * MS
+    assert (gr[0] // MS) % TICK_MS != 0 or (de[0] // MS) % TICK_MS != 0
     # the fingers close as the grasp starts; HALT after the move's 0.3 s
     grasp_at = gr[0]
     halts = [now for now, _, _, cmds in sent for c in cmds if c.op is RobotOp.HALT]
     assert halts == [grasp_at + 300 * MS]
-    # verify on the first tick after the close time at which the robot stands after the halt
-    # (acknowledged, then a later sample); the lift goes up from where the halt left the
-    # robot, not from the end of the trace
+    # verify as soon as the robot stands after the halt (acknowledged, then a later sample),
+    # no tick (the reference reads the position and lifts right after its HALT); the lift goes
+    # up from where the halt left the robot, not from the end of the trace
     verify_at = next(now for now, st, _, _ in sent if st is PickState.VERIFY)
-    assert verify_at == next(now for now, _, _, _ in sent if now > halts[0] + 2 * MS and (now // MS) % TICK_MS == 0)
+    assert halts[0] < verify_at <= halts[0] + 6 * MS
     lift = moves[3]
     halted_x = next(pose[0] for now, _, pose, _ in sent if now == verify_at)
     assert lift[3].x == round(halted_x, 2) and lift[3].x < gr[3].x - 100.0 and lift[3].z == -880.0
