@@ -134,17 +134,30 @@ class SynthBelt:
 
 
 def synth_source(fps: float = 30.0, speed_mm_s: float = 104.0, seed: int = 1,
-                 realtime: bool = True, fail: str = ""):  # -> CallableSource
+                 realtime: bool = True, fail: str = "", cut_after: int = 0):  # -> CallableSource
     """A picklable factory target for the worker: a real-time synthetic camera.
 
-    ``fail`` makes opening the camera raise ``OSError(fail)`` (for supervisor tests).
+    ``fail`` makes opening the camera raise ``OSError(fail)``, and ``cut_after`` (> 0) cuts
+    the feed after that many frames: no frame from then on, the source still open (for
+    supervisor and camera-health tests).
     """
     from cell.vision.source import CallableSource
 
     if fail:
         raise OSError(fail)
     belt = SynthBelt(fps=fps, speed_mm_s=speed_mm_s, seed=seed, realtime=realtime)
-    return CallableSource(belt.grab)
+    if cut_after <= 0:
+        return CallableSource(belt.grab)
+    left = [cut_after]
+
+    def grab():  # noqa: ANN202
+        if left[0] <= 0:
+            return None
+        got = belt.grab()
+        if got is not None:
+            left[0] -= 1
+        return got
+    return CallableSource(grab)
 
 
 def synth_px_to_mm(u: float, v: float, mm_per_px: float = 0.75) -> tuple[float, float]:

@@ -14,7 +14,6 @@ import math
 import signal
 import subprocess
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -88,9 +87,7 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
         rt = build_live(cfg, argparse.Namespace(), None)
         writer = _stats_writer(cfg, rt)
         # wait for the devices and the vision worker before starting (READY, as the service does)
-        deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline and not rt.io.connected():
-            time.sleep(0.1)
+        rt.io.wait_ready(30.0)
         rt.submit(CommandKind.START)
         stats = rt.run(duration_s=seconds, install_signals=True)
         if writer is not None:

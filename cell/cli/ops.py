@@ -94,7 +94,7 @@ _DEVICE_SUMMARY: dict[str, tuple[str, ...]] = {
     "gripper": ("position_mm", "moving", "holding"),
     "vacuum": ("valve_on", "pressure_kpa"),
     "safety": ("estop", "guard_closed"),
-    "vision": ("alive", "frames", "drops", "restarts"),
+    "vision": ("alive", "frames", "fps", "frame_age_ns", "drops", "restarts"),
 }
 
 

@@ -50,6 +50,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         from cell.service.api import attach_ops
         ops = attach_ops(rt, cfg, on_reload=lambda recipes: _stage_recipes(rt, recipes))
     if args.start:
+        wait_ready = getattr(rt.io, "wait_ready", None)
+        if wait_ready is not None and not wait_ready(30.0):  # (the start names what is missing)
+            print("cell run --start: devices or camera not ready after 30 s; starting anyway", file=sys.stderr)
         rt.submit(CommandKind.START)
     try:
         stats = rt.run(duration_s=args.seconds)

@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from cell.config.loader import Config, Recipe, RobotSpec
+from cell.config.loader import CameraSpec, Config, Recipe, RobotSpec
 from cell.fsm.cell_machine import CellMachine, CellState, FaultReason
 from cell.fsm.pick_machine import PickJob, PickMachine, PickOutcome, PickTuning, outcome_event
 from cell.core.image import (JOG_VALUES, Command, CommandKind, ConveyorOut, Event, GripperMode, GripperOut, Health,
@@ -61,6 +61,8 @@ class Controller:
                                            state_timeout_ms=cfg.timing.pick_timeout_ms,
                                            empty_below_mm=cfg.tools.empty_below_mm,
                                            command_latency_ms=_command_latency_ms(cfg)))
+        cam = cfg.device(CameraSpec)
+        self._frame_stale_ns = None if cam is None else int(cam.stale_ms * 1e6)
         self.seq = 0
         self.belt = ConveyorOut()
         self.jog_gripper = GripperOut(GripperMode.IDLE, cfg.tools.max_opening_mm, 0.0)
@@ -163,7 +165,7 @@ class Controller:
         if f.reason in (FaultReason.DEVICE_LOST, FaultReason.DEVICE_ERROR, FaultReason.ROBOT_ERROR):
             return self._unhealthy(inp) is None
         if f.reason is FaultReason.VISION_DOWN:
-            return inp.vision.alive
+            return self._vision_down(inp) is None
         return True
 
     def _fault(self, reason: FaultReason, detail: str, now: int, events: list[Event],
@@ -204,11 +206,24 @@ class Controller:
         if bad is not None:
             self._fault(bad[0], bad[1], now, events, robot)
             return
-        if state is CellState.RUN and not inp.vision.alive:
+        down = self._vision_down(inp) if state is CellState.RUN else None
+        if down is not None:
             if self.cfg.vision.on_down == "fault" and not self.pick.busy:
-                self._fault(FaultReason.VISION_DOWN, inp.vision.error or "the vision worker is down", now, events, robot)
+                self._fault(FaultReason.VISION_DOWN, down, now, events, robot)
             elif not self.pause_requested:
-                self.pause_requested = "vision down"
+                self.pause_requested = f"vision down: {down}"
+
+    def _vision_down(self, inp: InputImage) -> str | None:
+        """Why the cell cannot see, or None: the worker is down, or it runs but its camera
+        has delivered no frame for the camera's ``stale_ms`` (a cut feed keeps the worker's
+        heartbeat going while every object passes unseen)."""
+        v = inp.vision
+        if not v.alive:
+            return v.error or "the vision worker is down"
+        if self._frame_stale_ns is not None and v.frame_age_ns > self._frame_stale_ns:
+            return (f"camera: no frame for {v.frame_age_ns / 1e6:.0f} ms "
+                    f"(devices.camera.stale_ms {self._frame_stale_ns / 1e6:g}): check the camera and its cable")
+        return None
 
     # -- run ---------------------------------------------------------------------------------
     def _run(self, inp: InputImage, now: int, events: list[Event], robot: list[RobotCommand]) -> None:

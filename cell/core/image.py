@@ -116,6 +116,10 @@ class VisionIn:
     t_ns: int = 0  # time of the worker's last heartbeat
     health: Health = Health.OFFLINE
     error: str = ""
+    # how old the newest frame is (since the worker started, before its first), at the read;
+    # -1: not measured (no worker).  A live worker whose camera went quiet keeps beating.
+    frame_age_ns: int = -1
+    fps: float = 0.0  # frames per second over the last second or so
 
 
 class CommandKind(enum.Enum):

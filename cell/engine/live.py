@@ -149,6 +149,21 @@ class DriverPlant:
         inp = self.read()
         return all(getattr(inp, n).health is Health.OK for n in ("encoder", "conveyor", "gripper", "vacuum", "robot"))
 
+    def ready(self) -> bool:
+        """Every device connected and the camera delivering: a start before the first frame
+        would see the camera as quiet (its ``stale_ms``) and pause the cell again at once."""
+        if not self.connected():
+            return False
+        return self.vision is None or self.vision.snapshot().frames > 0
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not self.ready():
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.1)
+        return True
+
     def close(self) -> None:
         deadline = time.monotonic() + 0.3  # let the safe writes reach the devices
         while time.monotonic() < deadline and (self.robot.pending() or self.modbus.busy()):

@@ -34,8 +34,8 @@ from cell.vision.filter import FilterConfig, PixelToPlane, TargetFilter
 from cell.vision.frame import FrameSource
 
 # Shared counters (multiprocessing.Array of int64), indices:
-HB, FRAMES, DROPS, SENT, LAST_EXPOSURE, STARTED = range(6)
-N_SHARED = 6
+HB, FRAMES, DROPS, SENT, LAST_EXPOSURE, STARTED, LAST_FRAME = range(7)
+N_SHARED = 7
 ERR_LEN = 512
 
 
@@ -106,6 +106,7 @@ def worker_main(cfg: WorkerConfig, q: mp.Queue, shared, err, speed, stop) -> Non
             dets = filt.update(raws, frame.t_exposure_ns, frame.image.shape)
             shared[FRAMES] += 1
             shared[LAST_EXPOSURE] = frame.t_exposure_ns
+            shared[LAST_FRAME] = time.monotonic_ns()
             if dets:
                 _put_drop_oldest(q, tuple(dets), shared)
                 shared[SENT] += len(dets)
@@ -157,6 +158,8 @@ class VisionSupervisor:
         self._error = ""
         self._started_ns = 0
         self._last_hb = 0
+        self._fps = 0.0
+        self._fps_mark = (0, 0)  # (monotonic ns, frames) where the current rate window began
 
     # -- lifecycle -----------------------------------------------------------------
     def start(self) -> None:
@@ -199,6 +202,8 @@ class VisionSupervisor:
 
     def snapshot(self) -> VisionIn:
         sh = self._shared
+        last = int(sh[LAST_FRAME]) if self._alive else 0
+        since = last or self._started_ns
         return VisionIn(
             alive=self._alive,
             frames=self._frames_base + (int(sh[FRAMES]) if self._alive else 0),
@@ -207,6 +212,8 @@ class VisionSupervisor:
             t_ns=self._last_hb,
             health=self._health,
             error=self._error,
+            frame_age_ns=time.monotonic_ns() - since if since else -1,
+            fps=self._fps,
         )
 
     # -- watcher thread --------------------------------------------------------------
@@ -295,4 +302,15 @@ class VisionSupervisor:
             elif self._running and now >= self._next_start_ns:
                 self._restarts += 1
                 self._spawn()
+            self._count_rate(now)
             time.sleep(self.sup.poll_s)
+
+    def _count_rate(self, now: int) -> None:
+        """Frames per second, over windows of about a second (0 while the worker is down)."""
+        frames = self._frames_base + (int(self._shared[FRAMES]) if self._alive else 0)
+        t0, f0 = self._fps_mark
+        if not t0:
+            self._fps_mark = (now, frames)
+        elif now - t0 >= 1_000_000_000:
+            self._fps = (frames - f0) * 1e9 / (now - t0) if self._alive else 0.0
+            self._fps_mark = (now, frames)

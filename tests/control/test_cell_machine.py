@@ -157,6 +157,31 @@ def test_vision_down_pauses_or_faults(cfg) -> None:
     assert ctl.cell.current is CellState.IDLE
 
 
+def test_a_camera_without_frames_is_vision_down_though_the_worker_beats(cfg) -> None:
+    stale = cfg.devices["camera"].stale_ms  # 1000 ms in cell.yaml
+
+    def frames_aged(t: int, age_ms: float, **kw):  # noqa: ANN202
+        return healthy(t, vision=replace(healthy().vision, frame_age_ns=int(age_ms * MS), fps=0.0), **kw)
+
+    ctl, _ = make(cfg)
+    ctl.step(healthy(0, commands=(cmd(K.START),)), 0)
+    ctl.step(frames_aged(MS, stale - 1.0), MS)
+    assert ctl.cell.current is CellState.RUN  # within its limit
+    out = ctl.step(frames_aged(2 * MS, stale + 5.0), 2 * MS)
+    assert ctl.cell.current is CellState.IDLE and "cell.idle" in names(out)
+    idle = [e for e in out.events if e.name == "cell.idle"][0]
+    assert "camera: no frame for" in dict(idle.fields)["reason"]
+    fcfg = replace(cfg, vision=replace(cfg.vision, on_down="fault"))
+    ctl, _ = make(fcfg)
+    ctl.step(healthy(0, commands=(cmd(K.START),)), 0)
+    ctl.step(frames_aged(MS, stale + 5.0), MS)
+    assert ctl.cell.fault.reason is FaultReason.VISION_DOWN and "devices.camera.stale_ms" in ctl.cell.fault.detail
+    ctl.step(frames_aged(2 * MS, stale + 7.0, commands=(cmd(K.RESET),)), 2 * MS)
+    assert ctl.cell.current is CellState.FAULT  # no reset while the camera is still quiet
+    ctl.step(frames_aged(3 * MS, 20.0, commands=(cmd(K.RESET),)), 3 * MS)
+    assert ctl.cell.current is CellState.IDLE
+
+
 def test_invalid_commands_are_refused_not_raised(cfg) -> None:
     ctl, _ = make(cfg)
     out = ctl.step(healthy(0, commands=(cmd(K.RESET), cmd(K.STOP), cmd(K.CALIBRATE, "next"))), 0)

@@ -96,3 +96,16 @@ def test_full_queue_drops_oldest_and_counts():
     got = [q.get(timeout=2)[0].t_exposure_ns for _ in range(2)]
     assert got == [3, 4]
     assert shared[DROPS] == 3
+
+
+def test_a_cut_camera_feed_shows_as_frame_age_while_the_worker_still_beats():
+    cfg = WorkerConfig(source_factory=functools.partial(synth_source, fps=20.0, speed_mm_s=400.0, cut_after=40),
+                       detector_factory=functools.partial(ClassicalDetector, ClassicalConfig(model="none")),
+                       pixel_to_plane=synth_px_to_mm, filter=FilterConfig(belt_speed_mm_s=400.0), nice=0)
+    with VisionSupervisor(cfg, SupervisorConfig(heartbeat_timeout_s=2.0)) as sup:
+        live = wait_snap(sup, lambda s: s.frames >= 10 and s.fps > 5.0, 60.0)
+        assert live is not None and 0 <= live.frame_age_ns < 500_000_000
+        cut = wait_snap(sup, lambda s: s.frames >= 40 and s.frame_age_ns > 1_500_000_000, 30.0)
+        assert cut is not None, "the frame age never grew after the feed was cut"
+        assert cut.alive and cut.health == Health.OK  # the heartbeat alone says nothing of the camera
+        assert wait_snap(sup, lambda s: s.fps == 0.0, 5.0) is not None
