@@ -93,7 +93,7 @@ _DEVICE_SUMMARY: dict[str, tuple[str, ...]] = {
     "encoder": ("count", "rejected_jumps"),
     "gripper": ("position_mm", "moving", "holding"),
     "vacuum": ("valve_on", "pressure_kpa"),
-    "safety": ("estop", "guard_closed"),
+    "safety": ("estop", "guard_closed", "monitored"),
     "vision": ("alive", "frames", "fps", "frame_age_ns", "drops", "restarts"),
 }
 

@@ -44,7 +44,7 @@ class CalibrationSession:
     captures: int = 0
 
 
-_DEVICE_FIELDS = ("encoder", "conveyor", "gripper", "vacuum", "robot")
+_DEVICE_FIELDS = ("encoder", "conveyor", "gripper", "vacuum", "robot", "safety")
 _JOG_AXES = {"x": 0, "y": 1, "z": 2, "r": 3}
 _MAX_JOG_MM = 100.0
 
@@ -135,6 +135,8 @@ class Controller:
     def _start_problem(self, inp: InputImage) -> tuple[FaultReason, str] | None:
         if inp.safety.estop:
             return FaultReason.ESTOP, "emergency stop pressed"
+        if not inp.safety.guard_closed:
+            return FaultReason.GUARD_OPEN, "the guard is open"
         if not self.calibrated:
             return FaultReason.CALIBRATION_MISSING, "no valid calibration file"
         bad = self._unhealthy(inp)
@@ -160,7 +162,7 @@ class Controller:
         f = self.cell.fault
         if f is None:
             return False
-        if inp.safety.estop:
+        if inp.safety.estop or (f.reason is FaultReason.GUARD_OPEN and not inp.safety.guard_closed):
             return False
         if f.reason in (FaultReason.DEVICE_LOST, FaultReason.DEVICE_ERROR, FaultReason.ROBOT_ERROR):
             return self._unhealthy(inp) is None
@@ -195,6 +197,11 @@ class Controller:
             return
         if inp.safety.estop:
             self._fault(FaultReason.ESTOP, "emergency stop pressed", now, events, robot)
+            return
+        # the guard may stand open while only the operator moves the robot (idle: maintenance
+        # and jogging; calibration: the touches are jogged); sorting halts in the scan that sees it
+        if not inp.safety.guard_closed and state is CellState.RUN:
+            self._fault(FaultReason.GUARD_OPEN, "the guard opened", now, events, robot)
             return
         if inp.watchdog_trips > self.watchdog_trips:
             self.watchdog_trips = inp.watchdog_trips

@@ -84,6 +84,8 @@ class SafetyIn:
     guard_closed: bool = True  # when the safety device reports it)
     t_ns: int = 0
     health: Health = Health.OK
+    error: str = ""
+    monitored: bool = True  # False: no safety device configured (these values are assumed)
 
 
 @dataclass(frozen=True, slots=True)

@@ -15,6 +15,7 @@ from cell.config.devices import CameraSpec, RobotSpec
 from cell.config.loader import Config
 from cell.core.image import (GripperMode, GripperOut, Health, InputImage, OutputImage, RobotCommand, RobotOp,
                              SafetyIn, VisionIn)
+from cell.core.log import get_logger
 from cell.io.devices import ModbusIO
 from cell.io.robot import RobotDriver
 from cell.kin.fromconfig import limits_from, workspace_from
@@ -95,6 +96,11 @@ class DriverPlant:
         self.modbus = ModbusIO.from_config(cfg.devices.values(), cfg.buses, tcp_override=modbus_tcp)
         # the scan's images have one device of each kind, whatever cell.yaml calls it
         self.dev = {kind: self.modbus.of_kind(kind) for kind in ("encoder", "conveyor", "gripper", "vacuum")}
+        self.safety = next((d for d in self.modbus.devices.values() if d.kind == "safety"), None)
+        if self.safety is None:  # a cell without one runs on its hard-wired safety chain alone
+            get_logger().warning("safety.unmonitored", config=str(cfg.file),
+                         message="no safety device configured: this controller does not see the e-stop or the "
+                                 "guard (add a device of kind safety to cell.yaml)")
         rdev = cfg.device(RobotSpec)
         if rdev is None:
             raise ValueError(f"{cfg.file}: no device of kind robot")  # load_config requires one
@@ -123,7 +129,9 @@ class DriverPlant:
                 self.vision.set_belt_speed(v)
         return InputImage(encoder=enc, conveyor=d["conveyor"].snapshot(now),
                           gripper=d["gripper"].snapshot(now), vacuum=d["vacuum"].snapshot(now),
-                          robot=self.robot.snapshot(), safety=SafetyIn(False, True, now, Health.OK),
+                          robot=self.robot.snapshot(),
+                          safety=self.safety.snapshot(now) if self.safety is not None else
+                          SafetyIn(False, True, now, Health.OK, monitored=False),
                           vision=vis, detections=dets)
 
     def write(self, out: OutputImage) -> None:

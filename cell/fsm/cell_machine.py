@@ -27,6 +27,7 @@ _CELL_STATES = MappingProxyType({s.value: s for s in CellState})
 
 class FaultReason(str, enum.Enum):
     ESTOP = "estop"
+    GUARD_OPEN = "guard_open"  # the guard door (or another interlocked cover) is open
     DEVICE_LOST = "device_lost"  # a device's inputs are stale or it went offline
     DEVICE_ERROR = "device_error"  # a device answers with an error (drive fault, exception)
     ROBOT_ERROR = "robot_error"  # the robot refused or reported an error
@@ -38,6 +39,7 @@ class FaultReason(str, enum.Enum):
 #: What an operator is told to do for each fault (shown by ``cell status``).
 FAULT_ADVICE: dict[FaultReason, str] = {
     FaultReason.ESTOP: "release the emergency stop, then `cell reset`",
+    FaultReason.GUARD_OPEN: "shut the guard (nobody inside the cell), then `cell reset`",
     FaultReason.DEVICE_LOST: "check the device's cable and power, then `cell reset`",
     FaultReason.DEVICE_ERROR: "read the device's error code, clear it at the device, then `cell reset`",
     FaultReason.ROBOT_ERROR: "check the robot controller (power, errors), then `cell reset`",

@@ -18,9 +18,9 @@ from dataclasses import dataclass, field, replace
 from typing import Callable, Generic, Iterable, Mapping, TypeVar
 
 from cell.config.buses import Bus as BusConfig
-from cell.config.devices import ConveyorSpec, DeviceSpec, EncoderSpec, ModbusDeviceSpec, VacuumSpec
+from cell.config.devices import ConveyorSpec, DeviceSpec, EncoderSpec, ModbusDeviceSpec, SafetySpec, VacuumSpec
 from cell.core.image import (ConveyorIn, ConveyorOut, EncoderIn, GripperIn, GripperMode, GripperOut,
-                             Health, VacuumIn)
+                             Health, SafetyIn, VacuumIn)
 from cell.io.bus import Bus, Poll
 from cell.io.modbus import BusSpec, ModbusLink, Reply, ReplyKind
 from cell.io.profile import Profile, Register, load_profile, plan_reads, resolve_profiles
@@ -560,10 +560,37 @@ class Vacuum(ModbusDevice):
                         t_ns=t, health=health, error=err)
 
 
+# -- safety ----------------------------------------------------------------------------
+
+class Safety(ModbusDevice):
+    """E-stop and guard contacts on a digital input word (the profile's bits): a bit reads 1
+    while its circuit is closed.  Until the first good read the cell assumes the unsafe state
+    (pressed, open), so a start before the device answers is refused; the device's own loss is
+    its health (the controller faults on it)."""
+
+    kind = "safety"
+
+    def __init__(self, spec: SafetySpec, bus: Bus, profile: Profile | None = None):
+        super().__init__(spec, bus, profile)
+        self._estop_bit = int(self.profile.param("estop_bit"))
+        self._guard_bit = int(self.profile.param("guard_bit"))
+
+    def read_roles(self) -> list[str]:
+        return ["inputs"]
+
+    def snapshot(self, now_ns: int | None = None) -> SafetyIn:
+        health, err, t = self.health(now_ns)
+        word = self._raw("inputs")
+        if word is None:
+            return SafetyIn(estop=True, guard_closed=False, t_ns=t, health=health, error=err)
+        return SafetyIn(estop=not word >> self._estop_bit & 1, guard_closed=bool(word >> self._guard_bit & 1),
+                        t_ns=t, health=health, error=err)
+
+
 # -- factory ---------------------------------------------------------------------------
 
 DEVICE_CLASSES: Mapping[str, type[ModbusDevice]] = {
-    "encoder": Encoder, "conveyor": Conveyor, "gripper": Gripper, "vacuum": Vacuum}
+    "encoder": Encoder, "conveyor": Conveyor, "gripper": Gripper, "vacuum": Vacuum, "safety": Safety}
 
 
 @dataclass
@@ -664,5 +691,5 @@ def build_modbus_devices(specs: Iterable[ModbusDeviceSpec], buses: Mapping[str, 
     return list(links.values()), devices
 
 
-__all__ = ["CommandOutput", "Conveyor", "Encoder", "Gripper", "ModbusDevice", "ModbusIO", "Vacuum",
+__all__ = ["CommandOutput", "Conveyor", "Encoder", "Gripper", "ModbusDevice", "ModbusIO", "Safety", "Vacuum",
            "build_modbus_devices", "bus_specs", "driven", "run_command", "write_role"]

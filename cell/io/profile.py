@@ -20,7 +20,7 @@ from cell.config.devices import ModbusDeviceSpec
 from cell.config.dsl import ConfigError, Mark, Problems, Section, open_file
 
 PROFILE_DIR = Path(__file__).with_name("profiles")
-KINDS = ("encoder", "conveyor", "gripper", "vacuum")
+KINDS = ("encoder", "conveyor", "gripper", "vacuum", "safety")
 
 
 @dataclass(frozen=True)
@@ -75,6 +75,13 @@ SCHEMAS: dict[str, KindSchema] = {
         required={"pressure": RoleRule("r")},
         optional={"valve": RoleRule("w", ("off", "on"))},
         params={},
+    ),
+    # safety contacts on a digital input word: each bit reads 1 while its circuit is closed
+    # (e-stop released, guard shut), so a broken wire reads as pressed / open
+    "safety": KindSchema(
+        required={"inputs": RoleRule("r")},
+        optional={},
+        params={"estop_bit": (None, 0, 31), "guard_bit": (None, 0, 31)},
     ),
 }
 

@@ -47,6 +47,11 @@ class PlantParams:
     vacuum_open_kpa: float = -8.0  # valve on, cup in free air
 
 
+# The cell's safety contacts on the gripper's direct inputs (holding 160; profile safety-ref):
+# e-stop NC channel on input 0, guard switch on input 1, 1 = circuit closed.
+DIRECT_INPUTS, ESTOP_INPUT_BIT, GUARD_INPUT_BIT = 160, 0, 1
+
+
 @dataclass
 class PlantState:
     """Everything the plant knows (the truth).  Copy it with :meth:`Plant.state`."""
@@ -74,6 +79,8 @@ class PlantState:
     vacuum_kpa: float = 0.0
     cup_sealed: bool = False  # world sets it
     vacuum_override_kpa: float | None = None
+    estop_pressed: bool = False  # the cell's safety contacts (the gripper's direct inputs)
+    guard_open: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -206,6 +213,21 @@ class Plant:
     def set_gripper_fault(self, code: int) -> None:
         with self._lock:
             self._s.gripper_fault = code
+
+    def set_safety(self, *, estop_pressed: bool | None = None, guard_open: bool | None = None) -> None:
+        """Press or release the e-stop, open or shut the guard (None: leave as it is)."""
+        with self._lock:
+            if estop_pressed is not None:
+                self._s.estop_pressed = estop_pressed
+            if guard_open is not None:
+                self._s.guard_open = guard_open
+
+    def safety_inputs(self) -> int:
+        """The direct input word as wired (safety-ref): bit 0 the e-stop's NC channel, bit 1
+        the guard switch, each 1 while its circuit is closed."""
+        with self._lock:
+            s = self._s
+            return (0 if s.estop_pressed else 1 << ESTOP_INPUT_BIT) | (0 if s.guard_open else 1 << GUARD_INPUT_BIT)
 
     def inject_encoder_jump(self, counts: int, reads: int | None = 1) -> None:
         """The next ``reads`` encoder reads are off by ``counts`` (None = from now on)."""
@@ -428,6 +450,8 @@ class RMAxisPeer:
         if address < DIRECT_OUTPUTS + 2 and DIRECT_OUTPUTS < address + count:
             outputs = int(self.plant.read("gripper", "valve") == "on") << VALVE_OUTPUT_BIT
             self._store(DIRECT_OUTPUTS, self.int32.encode_raw(outputs))
+        if address < DIRECT_INPUTS + 2 and DIRECT_INPUTS < address + count:
+            self._store(DIRECT_INPUTS, self.int32.encode_raw(self.plant.safety_inputs()))
         return [self.holding.get(a, 0) for a in range(address, address + count)]
 
     def write_holding(self, address: int, words: list[int]) -> None:

@@ -147,12 +147,13 @@ def test_a_wrong_device_kind_is_one_problem_not_a_cascade(cellcopy: Path) -> Non
 
 
 def test_each_device_kind_has_its_own_typed_spec() -> None:
-    from cell.config.devices import CameraSpec, ConveyorSpec, EncoderSpec, GripperSpec, RobotSpec, VacuumSpec
+    from cell.config.devices import (CameraSpec, ConveyorSpec, EncoderSpec, GripperSpec, RobotSpec, SafetySpec,
+                                     VacuumSpec)
 
     cfg = load_config(ROOT / "cell.yaml")
     types = {name: type(d) for name, d in cfg.devices.items()}
     assert types == {"encoder": EncoderSpec, "conveyor": ConveyorSpec, "gripper": GripperSpec,
-                     "vacuum": VacuumSpec, "robot": RobotSpec, "camera": CameraSpec}
+                     "vacuum": VacuumSpec, "safety": SafetySpec, "robot": RobotSpec, "camera": CameraSpec}
     assert cfg.device(RobotSpec) is cfg.devices["robot"] and cfg.device(RobotSpec).poll_hz == 40.0
     enc, conv = cfg.devices["encoder"], cfg.devices["conveyor"]
     assert (enc.poll_s, enc.stale_s, conv.poll_s, conv.stale_s) == (0.0, 0.15, 0.04, 1.0)

@@ -245,3 +245,51 @@ def test_fingers_grasp_within_their_spare_opening_and_not_beyond_it(cfg) -> None
         assert [o.result for o in planner.outcomes] == [want], kw
         if want is PickResult.TIMEOUT:
             assert "mm off the object" in planner.outcomes[0].reason
+
+
+def test_estop_or_guard_mid_pick_halts_in_that_scan_valve_off_belt_stopped(cfg) -> None:
+    from cell.core.image import RobotOp
+    from cell.fsm.cell_machine import CellState, FaultReason
+
+    for field, value, reason in (("estop", True, FaultReason.ESTOP), ("guard_closed", False, FaultReason.GUARD_OPEN)):
+        ctl, planner = make(cfg)
+        planner.jobs = [job("suction")]
+        io = ScriptedIO(robot_mm_s=ROBOT_MM_S)
+        now, pressed, out = 0, False, None
+        for i in range(3000):
+            io.advance(now)
+            inp = io.read()
+            if i == 0:
+                inp = replace(inp, commands=(cmd(K.START),))
+            pressed = pressed or ctl.pick.current is PickState.GRASP  # the valve is open now
+            if pressed:
+                inp = replace(inp, safety=replace(inp.safety, **{field: value}))
+            out = ctl.step(inp, now)
+            io.write(out)
+            now += 2 * MS
+            if pressed:
+                break
+        assert pressed and out is not None
+        # the scan that first saw the input: HALT on the wire, valve off, belt stopped, fault
+        assert any(c.op is RobotOp.HALT for c in out.robot)
+        assert not out.valve_on and not out.conveyor.run
+        assert ctl.cell.current is CellState.FAULT and ctl.cell.fault.reason is reason
+        assert [o.result for o in planner.outcomes] == [PickResult.ABORTED]
+        # reset refused while it lasts; released (shut) + reset -> idle
+        inp = replace(io.read(), safety=replace(io.read().safety, **{field: value}), commands=(cmd(K.RESET),))
+        ctl.step(inp, now)
+        assert ctl.cell.current is CellState.FAULT
+        ctl.step(replace(io.read(), commands=(cmd(K.RESET),)), now + 2 * MS)
+        assert ctl.cell.current is CellState.IDLE
+
+
+def test_an_open_guard_is_allowed_while_idle_and_refuses_the_start(cfg) -> None:
+    from cell.fsm.cell_machine import CellState, FaultReason
+
+    ctl, _ = make(cfg)
+    io = ScriptedIO(robot_mm_s=ROBOT_MM_S)
+    open_guard = replace(io.read().safety, guard_closed=False)
+    ctl.step(replace(io.read(), safety=open_guard), 0)
+    assert ctl.cell.current is CellState.IDLE  # jogging and maintenance with the guard open
+    ctl.step(replace(io.read(), safety=open_guard, commands=(cmd(K.START),)), 2 * MS)
+    assert ctl.cell.current is CellState.FAULT and ctl.cell.fault.reason is FaultReason.GUARD_OPEN

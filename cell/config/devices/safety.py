@@ -1,4 +1,4 @@
-"""``kind: safety`` — safety inputs over Modbus (read from the configuration; no driver uses them yet)."""
+"""``kind: safety`` — the e-stop and guard contacts, read over Modbus (``cell.io.devices.Safety``)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
