@@ -26,6 +26,9 @@ def register(sub) -> None:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=43000)
     p.add_argument("--timeout", type=float, default=10.0)
+    p.add_argument("--config", default="cell.yaml", help="the cell's configuration: moves must stay in its workspace")
+    p.add_argument("--unchecked", action="store_true",
+                   help="send requests as they are: no check of the request or of the move's destination")
     p.set_defaults(func=_cmd_send)
 
 
@@ -54,9 +57,18 @@ def _cmd_send(a: argparse.Namespace) -> int:
     except OSError as e:
         print(f"cannot connect to {a.host}:{a.port}: {e}", file=sys.stderr)
         return 2
+    ws = None
+    if not a.unchecked:
+        from cell.config.loader import load_config
+        from cell.kin.fromconfig import workspace_from
+        ws = workspace_from(load_config(a.config, with_recipes=False).robot)
     rc = 0
     try:
         for req in a.requests:
+            why = None if ws is None else _refusal(req, c, ws, a.timeout)
+            if why is not None:
+                print(f"{req} -> not sent: {why} (--unchecked sends it anyway)", file=sys.stderr)
+                return 2
             try:
                 reply, t0, t1 = c.request(req, a.timeout)
             except Exception as e:  # a tool prints the fault and stops
@@ -68,6 +80,28 @@ def _cmd_send(a: argparse.Namespace) -> int:
     finally:
         c.close()
     return rc
+
+
+def _refusal(req: str, conn: RobotConnection, ws: Workspace, timeout: float) -> str | None:
+    """Why ``req`` must not go to the robot: not a request the server handles safely, or a
+    move whose destination is outside the workspace (an ``MI`` from where the robot is now,
+    composed in the tool frame as the server does; a missing coordinate is 0, as there)."""
+    from cell.io import robot_protocol as rp
+    from cell.kin.pose import tool_step
+
+    why = rp.check_request(req)
+    if why is not None or not req.startswith(("<MA:", "<MI:")):
+        return why
+    args = {p[0]: float(p[1:]) for p in req[4:-1].split(",")}
+    xyzr = tuple(args.get(k, 0.0) for k in "xyzr")
+    if req.startswith("<MI:"):
+        reply, _, _ = conn.request(rp.READ_POSITION, timeout)
+        pos = rp.parse_position(reply) if isinstance(reply, rp.Reply) and reply.ok else None
+        if not isinstance(pos, rp.Position):
+            return f"cannot read the robot's position to check the incremental move ({reply})"
+        xyzr = tool_step((pos.x, pos.y, pos.z, pos.r), xyzr)
+    why = ws.check(*xyzr)
+    return None if why is None else f"destination ({', '.join(f'{v:g}' for v in xyzr)}) outside the workspace: {why}"
 
 
 def _pct(xs: list[float], q: float) -> float:

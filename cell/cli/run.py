@@ -12,6 +12,7 @@ from cell.core.log import setup_logging
 from cell.engine.record import read_recording, replay
 from cell.engine.runtime import CellRuntime
 from cell.engine.wiring import build_controller
+from cell.kin.reach import require_reachable
 
 
 def cmd_check(args: argparse.Namespace) -> int:
@@ -20,6 +21,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config)
     resolve_profiles(driven(cfg.devices.values()))  # a device's register profile is checked too
+    require_reachable(cfg)  # home and bins within the robot's reach
     print(summary(cfg))
     return 0
 

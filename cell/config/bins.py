@@ -2,15 +2,16 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from cell.config.dsl import Section
+from cell.config.dsl import Mark, Section
 
 
 @dataclass(frozen=True)
 class Bin:
     name: str
     at: tuple[float, float, float]
+    at_mark: Mark | None = field(default=None, compare=False)  # where ``at`` is written (reach checks)
 
 
 def load(top: Section, z_range: tuple[float, float]) -> dict[str, Bin]:
@@ -20,7 +21,7 @@ def load(top: Section, z_range: tuple[float, float]) -> dict[str, Bin]:
         name = sec.getstr("name")
         if name in out:
             sec.error("name", f"bin {name!r} is defined twice")
-        out[name] = Bin(name=name, at=sec.getxyz("at"))
+        out[name] = Bin(name=name, at=sec.getxyz("at"), at_mark=sec.mark("at"))
         z = out[name].at[2]
         # NaN: the point or the workspace was wrong, and that was reported already
         if all(map(math.isfinite, (z, *z_range))) and not (z_range[0] <= z <= z_range[1]):

@@ -1,9 +1,9 @@
 """``robot:`` home, workspace, Delta kinematics, speed limits and the travel heights."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from cell.config.dsl import Section
+from cell.config.dsl import Mark, Section
 
 
 @dataclass(frozen=True)
@@ -35,6 +35,7 @@ class Robot:
     approach_speed_pct: float
     safe_z_mm: float  # travel height above the belt
     belt_z_mm: float  # belt surface in the robot frame (nominal)
+    home_mark: Mark | None = field(default=None, compare=False)  # where ``home`` is written (reach checks)
 
 
 def _workspace(s: Section) -> Workspace:
@@ -77,6 +78,7 @@ def load(top: Section) -> Robot:
         approach_speed_pct=s.getfloat("approach_speed_pct", 50.0, above=0.0, maxval=100.0, unit="%"),
         safe_z_mm=s.getfloat("safe_z_mm", unit="mm"),
         belt_z_mm=s.getfloat("belt_z_mm", unit="mm"),
+        home_mark=s.mark("home"),
     )
     if not (ws.z_min_mm <= r.safe_z_mm <= ws.z_max_mm):
         s.error("safe_z_mm", f"must lie inside the workspace z range {ws.z_min_mm:g}..{ws.z_max_mm:g} mm")

@@ -5,6 +5,7 @@ from typing import Any
 
 from cell.config.loader import Config
 from cell.control.controller import Controller, Planner
+from cell.kin.reach import require_reachable
 
 
 def build_planner(cfg: Config, calibration: Any, *, synthetic_targets: int | None = None) -> Planner:
@@ -19,5 +20,6 @@ def build_planner(cfg: Config, calibration: Any, *, synthetic_targets: int | Non
 
 
 def build_controller(cfg: Config, calibration: Any, synthetic: bool) -> Controller:
+    require_reachable(cfg)  # a bin or a home out of reach is a configuration error, before any motion
     planner = build_planner(cfg, None if synthetic else calibration)
     return Controller(cfg, planner, calibrated=synthetic or calibration is not None)

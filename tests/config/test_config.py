@@ -158,3 +158,25 @@ def test_each_device_kind_has_its_own_typed_spec() -> None:
     enc, conv = cfg.devices["encoder"], cfg.devices["conveyor"]
     assert (enc.poll_s, enc.stale_s, conv.poll_s, conv.stale_s) == (0.0, 0.15, 0.04, 1.0)
     assert not hasattr(cfg.devices["robot"], "profile") and not hasattr(enc, "latency_ms")
+
+
+def test_a_bin_or_home_out_of_the_robots_reach_is_refused_by_check_and_at_start(cellcopy: Path, capsys) -> None:
+    from cell.cli.main import main
+    from cell.engine.wiring import build_controller
+
+    cfg = cellcopy / "cell.yaml"
+    assert main(["check", "--config", str(cfg)]) == 0
+    capsys.readouterr()
+    # z is within the workspace range (the loader's own check passes); x is beyond the arms
+    _edit(cfg, "{name: plastic,     at: [-473, 96, -810]}", "{name: plastic,     at: [-900, 96, -810]}")
+    assert main(["check", "--config", str(cfg)]) == 1
+    err = capsys.readouterr().err
+    assert "cell.yaml:" in err and "bins[0].at" in err and "bin 'plastic' [-900, 96, -810]" in err
+    assert "outside the robot's workspace" in err and "xy radius" in err
+    with pytest.raises(ConfigError) as e:
+        build_controller(load_config(cfg), None, synthetic=True)  # `cell run` / `cell demo`: no motion
+    assert "bin 'plastic'" in str(e.value)
+    _edit(cfg, "{name: plastic,     at: [-900, 96, -810]}", "{name: plastic,     at: [-473, 96, -810]}")
+    _edit(cfg, "home: [0, 0, -790]", "home: [380, 300, -790]")  # the server's frame rule
+    assert main(["check", "--config", str(cfg)]) == 1
+    assert "home [380, 300, -790]" in capsys.readouterr().err

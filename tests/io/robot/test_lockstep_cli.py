@@ -80,10 +80,19 @@ def test_cli_registration_and_bench_function(capsys):
     with RobotServer(RobotModel()) as srv:
         res = robot_cli.bench("127.0.0.1", srv.port, 20, WS)
         assert res["R:p"]["p50_ms"] > 0 and res["submit->ack"]["n"] == 20
-        a = ap.parse_args(["robot-cmd", "--port", str(srv.port), "<R:p>", "<MA:x0,y0,z-2000>"])
-        assert a.func(a) == 1  # the second one is refused by the robot
-    out = capsys.readouterr().out
-    assert "Position:" in out and "ok=False" in out
+        a = ap.parse_args(["robot-cmd", "--port", str(srv.port), "--unchecked", "<R:p>", "<MA:x0,y0,z-2000>"])
+        assert a.func(a) == 1  # sent as it is: the second one is refused by the robot
+        out = capsys.readouterr().out
+        assert "Position:" in out and "ok=False" in out
+        moves = srv.model.moves
+        for req in ("<MA:x0,y0,z-2000>", "<MA:x500,y300,z-900>", "<MI:z500>", "<MA:x0,y0,z-900,lTrue>"):
+            a = ap.parse_args(["robot-cmd", "--port", str(srv.port), req])
+            assert a.func(a) == 2, req  # checked: not sent
+            err = capsys.readouterr().err
+            assert "not sent" in err and "--unchecked" in err, err
+        assert srv.model.moves == moves  # nothing reached the robot
+        a = ap.parse_args(["robot-cmd", "--port", str(srv.port), "<MI:z10>", "<MA:x10,y20,z-900,r15>"])
+        assert a.func(a) == 0  # within reach: sent
 
 
 def _link_run():
