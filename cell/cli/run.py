@@ -29,6 +29,17 @@ def cmd_check(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     setup_logging(args.log_level)
     cfg = load_config(args.config)
+    if not args.no_api:
+        from cell.service.instance import AlreadyRunning, hold_instance_lock
+        try:
+            lock = hold_instance_lock(cfg.paths.socket)  # noqa: F841 - held until the process exits
+        except AlreadyRunning as e:
+            print(f"cell run: {e}", file=sys.stderr)
+            return 1
+        except OSError as e:
+            print(f"cell run: cannot lock {cfg.paths.socket}.lock ({e.strerror}): check paths.socket in "
+                  f"{cfg.file} and that its folder is writable", file=sys.stderr)
+            return 1
     record = Path(args.record) if args.record else cfg.paths.record
     if args.sim:
         from cell.engine.live import build_live

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import collections
 import itertools
+import os
 import signal
+import sys
 import threading
 import time
 from dataclasses import replace
@@ -72,6 +74,10 @@ class EventSink:
         self._drain()
 
 
+# the process exit itself (interpreter teardown, log flush) after the deadline's forced exit
+_EXIT_MARGIN_S = 0.1
+
+
 class CellRuntime:
     def __init__(self, cfg: Config, io: PlantIO, controller: Controller, *, record: Path | None = None,
                  header: dict[str, Any] | None = None, handlers: list[Callable[[Event], None]] | None = None):
@@ -90,6 +96,7 @@ class CellRuntime:
                                  slack=self._slack)
         self._inp: InputImage | None = None
         self._slack_hooks: list[Callable[[int], None]] = []
+        self._deadline: threading.Timer | None = None  # armed by a stop signal (timing.shutdown_ms)
 
     # -- command inbox (any thread) ------------------------------------------------------------
     def submit(self, kind: CommandKind, arg: str = "", *, jog: JogRequest | None = None) -> int:
@@ -150,8 +157,8 @@ class CellRuntime:
         for note in apply_realtime(self.cfg.timing.rt_priority, self.cfg.timing.cpu_affinity):
             self.log.warning("scan.realtime_refused", detail=note)
         if install_signals:
-            signal.signal(signal.SIGTERM, lambda *_: self.engine.request_stop())
-            signal.signal(signal.SIGINT, lambda *_: self.engine.request_stop())
+            signal.signal(signal.SIGTERM, lambda *_: self.stop_within_deadline())
+            signal.signal(signal.SIGINT, lambda *_: self.stop_within_deadline())
         self.sink.start()
         self.log.info("cell.start", period_ms=self.cfg.timing.scan_period_ms, config=self.cfg.file)
         stats: ScanStatistics | None = None
@@ -162,6 +169,25 @@ class CellRuntime:
         assert stats is not None
         return stats
 
+    def stop_within_deadline(self) -> None:
+        """Stop the scan (a signal): the outputs go safe and everything closes, and if a device
+        or a thread still holds the exit when ``timing.shutdown_ms`` is up, the process exits
+        then anyway (a frozen peer's timeouts must not keep systemd waiting)."""
+        if self._deadline is None:
+            budget = self.cfg.timing.shutdown_ms / 1e3
+            self._deadline = threading.Timer(max(0.05, budget - _EXIT_MARGIN_S), self._overdue, (budget,))
+            self._deadline.daemon = True
+            self._deadline.start()
+        self.engine.request_stop()
+
+    def _overdue(self, budget_s: float) -> None:
+        self.log.error("cell.shutdown_overdue", shutdown_ms=round(budget_s * 1e3),
+                       detail="outputs were made safe; devices still closing: exiting now "
+                              "(timing.shutdown_ms)")
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
+
     def shutdown(self) -> None:
         t0 = time.monotonic()
         try:
@@ -171,4 +197,6 @@ class CellRuntime:
                 self.recorder.close()
             self.sink.stop()
             self.io.close()
+            if self._deadline is not None:
+                self._deadline.cancel()
             self.log.info("cell.stopped", shutdown_ms=round((time.monotonic() - t0) * 1e3, 1))

@@ -76,8 +76,25 @@ def _put_drop_oldest(q: mp.Queue, item: tuple[Detection, ...], shared) -> None:
         shared[DROPS] += len(item)
 
 
+def _die_with_parent() -> None:
+    """Linux: the kernel sends this process SIGTERM when the cell's process dies, so a
+    worker blocked in a camera read does not outlive a killed cell either.  (It follows the
+    thread that started the worker: the cell's main thread or the supervisor's watcher, which
+    both live as long as the cell.)"""
+    try:
+        import ctypes
+        import signal as _signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(_signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: the loop's parent check still ends the worker
+
+
 def worker_main(cfg: WorkerConfig, q: mp.Queue, shared, err, speed, stop) -> None:
     """Process entry point: runs until ``stop`` is set or the source is exhausted."""
+    parent = os.getppid()
+    _die_with_parent()
     try:
         if cfg.nice:
             try:
@@ -93,6 +110,8 @@ def worker_main(cfg: WorkerConfig, q: mp.Queue, shared, err, speed, stop) -> Non
         shared[STARTED] = time.monotonic_ns()
         last_speed = math.nan
         while not stop.is_set():
+            if os.getppid() != parent:  # the cell died (SIGKILL): nobody reads us any more
+                break
             shared[HB] = time.monotonic_ns()
             s = speed.value
             if not math.isnan(s) and s != last_speed:

@@ -109,3 +109,55 @@ def test_a_cut_camera_feed_shows_as_frame_age_while_the_worker_still_beats():
         assert cut is not None, "the frame age never grew after the feed was cut"
         assert cut.alive and cut.health == Health.OK  # the heartbeat alone says nothing of the camera
         assert wait_snap(sup, lambda s: s.fps == 0.0, 5.0) is not None
+
+
+_PARENT = """
+import functools, sys, time
+from cell.bench.vision_synth import synth_px_to_mm, synth_source
+from cell.vision.detect_classical import ClassicalConfig, ClassicalDetector
+from cell.vision.filter import FilterConfig
+from cell.vision.worker import VisionSupervisor, WorkerConfig
+# the feed goes quiet after 5 frames: a worker that never writes its queue again would not
+# notice a dead parent by a broken pipe
+cfg = WorkerConfig(source_factory=functools.partial(synth_source, fps=20.0, speed_mm_s=400.0, cut_after=5),
+                   detector_factory=functools.partial(ClassicalDetector, ClassicalConfig(model="none")),
+                   pixel_to_plane=synth_px_to_mm, filter=FilterConfig(belt_speed_mm_s=400.0), nice=0)
+sup = VisionSupervisor(cfg)
+sup.start()
+while sup.snapshot().frames < 3:
+    time.sleep(0.05)
+print(sup.pid, flush=True)
+time.sleep(120)
+"""
+
+
+def test_the_worker_exits_when_the_cell_is_killed():
+    import subprocess
+    import sys
+
+    parent = subprocess.Popen([sys.executable, "-c", _PARENT], stdout=subprocess.PIPE, text=True)
+    worker = None
+    try:
+        assert parent.stdout is not None
+        worker = int(parent.stdout.readline())
+        os.kill(worker, 0)  # alive
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=10)
+
+        def gone() -> bool:
+            try:
+                os.kill(worker, 0)
+            except ProcessLookupError:
+                return True
+            # a zombie (exited, not yet reaped by init) counts as gone
+            with open(f"/proc/{worker}/stat") as f:
+                return f.read().split(")")[-1].split()[0] == "Z"
+        assert wait_for(gone, 10.0), "the vision worker outlived the killed cell"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        if worker is not None:
+            try:
+                os.kill(worker, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
