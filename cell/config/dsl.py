@@ -59,7 +59,7 @@ class Problems:
     items: list[Problem] = field(default_factory=list)
 
     def add(self, file: str, node: yaml.Node | None, option: str, rule: str) -> None:
-        line, col = (node.start_mark.line + 1, node.start_mark.column + 1) if node else (1, 1)
+        line, col = _where(node)
         self.items.append(Problem(file, line, col, option, rule))
 
     def raise_if_any(self) -> None:
@@ -67,11 +67,21 @@ class Problems:
             raise ConfigError(self.items)
 
 
-def load_node(path: Path | str, problems: Problems, text: str | None = None) -> yaml.Node | None:
-    """Compose a YAML file into a node tree (keeps line/column marks); None on syntax error."""
-    path = Path(path)
+def _where(node: yaml.Node | None) -> tuple[int, int]:
+    """1-based line and column of a node (1, 1 for a node that was not read from a file)."""
+    mark = getattr(node, "start_mark", None)
+    return (mark.line + 1, mark.column + 1) if mark is not None else (1, 1)
+
+
+def _line_col(text: str | bytes, pos: int) -> tuple[int, int]:
+    nl = b"\n" if isinstance(text, bytes) else "\n"
+    return text.count(nl, 0, pos) + 1, pos - (text.rfind(nl, 0, pos) + 1) + 1
+
+
+def _read(path: Path, problems: Problems) -> str | None:
+    """The file's text, or None with the reason among the problems."""
     try:
-        source = path.read_text(encoding="utf-8") if text is None else text
+        raw = path.read_bytes()
     except OSError as exc:
         # A relative path is read from the current folder: say which file that was, so a
         # command started in the wrong folder is recognised at once.
@@ -80,18 +90,71 @@ def load_node(path: Path | str, problems: Problems, text: str | None = None) -> 
                                       "run where the file is, or give its path"))
         return None
     try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line, col = _line_col(raw, exc.start)
+        problems.items.append(Problem(str(path), line, col, "(file)",
+                                      f"not UTF-8 text (byte 0x{raw[exc.start]:02x}): is it a binary or "
+                                      "damaged file? save it as UTF-8 text, or give the right file"))
+        return None
+
+
+def _bad_scalars(node: yaml.Node) -> Iterator[tuple[yaml.Node, str]]:
+    """Scalars YAML cannot turn into a value (``!!int abc``, an unknown ``!tag``): each with why."""
+    seen: set[int] = set()
+    todo = [node]
+    while todo:
+        n = todo.pop()
+        if id(n) in seen:  # an alias: the same node again (may even be a cycle)
+            continue
+        seen.add(id(n))
+        if isinstance(n, yaml.ScalarNode):
+            try:
+                _scalar(n)
+            except Exception as exc:  # noqa: BLE001 — PyYAML's constructors raise many kinds
+                tag = n.tag.replace("tag:yaml.org,2002:", "!!")
+                unknown = isinstance(exc, yaml.constructor.ConstructorError) and exc.problem
+                yield n, str(exc.problem) if unknown else f"{n.value!r} is not a valid {tag}"
+        elif isinstance(n, yaml.SequenceNode):
+            todo.extend(n.value)
+        elif isinstance(n, yaml.MappingNode):
+            todo.extend(x for kv in n.value for x in kv)
+
+
+def load_node(path: Path | str, problems: Problems, text: str | None = None, *,
+              empty: str = "fill it in, or give the right file") -> yaml.Node | None:
+    """Compose a YAML file into a node tree (keeps line/column marks); None when the file cannot
+    be read, is not UTF-8, is empty (``empty`` says what to do then) or is not valid YAML."""
+    path = Path(path)
+    source = _read(path, problems) if text is None else text
+    if source is None:
+        return None
+    file = str(path)
+    try:
         node = yaml.compose(source, Loader=yaml.SafeLoader)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         line, col = (mark.line + 1, mark.column + 1) if mark else (1, 1)
         what = exc.problem or "syntax error"
-        problems.items.append(
-            Problem(str(path), line, col, "(yaml)", f"YAML syntax error: {what}; fix the file")
-        )
+        problems.items.append(Problem(file, line, col, "(yaml)", f"YAML syntax error: {what}; fix the file"))
+        return None
+    except yaml.reader.ReaderError as exc:  # a character YAML text may not hold (NUL, other controls)
+        line, col = _line_col(source, exc.position)
+        problems.items.append(Problem(file, line, col, "(file)",
+                                      f"not a text file: character #x{exc.character:04x} is not allowed in YAML; "
+                                      "is it a binary or damaged file? give the right file"))
+        return None
+    except (yaml.YAMLError, RecursionError) as exc:
+        what = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)
+        problems.items.append(Problem(file, 1, 1, "(yaml)", f"not valid YAML: {what}; fix the file"))
         return None
     if node is None:
-        node = yaml.MappingNode("tag:yaml.org,2002:map", [])
-    return node
+        problems.items.append(Problem(file, 1, 1, "(file)", f"the file is empty (no options at all); {empty}"))
+        return None
+    bad = sorted(_bad_scalars(node), key=lambda b: _where(b[0]))
+    for n, why in bad:
+        problems.add(file, n, "(yaml)", f"{why}; write a plain value")
+    return None if bad else node
 
 
 def _scalar(node: yaml.Node) -> Any:
@@ -129,7 +192,7 @@ class Section:
     def mark(self, key: str) -> Mark:
         """Where option ``key`` is written (the section itself if it is not, or if key is "")."""
         node = self._items[key][1] if key in self._items else self.node
-        line, col = (node.start_mark.line + 1, node.start_mark.column + 1) if node else (1, 1)
+        line, col = _where(node)
         return Mark(self.file, line, col, self._opt(key) if key else self.path)
 
     def has(self, key: str) -> bool:
@@ -296,9 +359,10 @@ def _show(value: Any) -> str:
     return repr(value)
 
 
-def open_file(path: Path | str, problems: Problems, text: str | None = None) -> Section:
+def open_file(path: Path | str, problems: Problems, text: str | None = None, *,
+              empty: str = "fill it in, or give the right file") -> Section:
     """Load a YAML file as its top-level :class:`Section` (empty, invalid section on error)."""
-    node = load_node(path, problems, text)
+    node = load_node(path, problems, text, empty=empty)
     sec = Section(node, str(path), problems)
     if node is None:
         sec.valid = False

@@ -93,7 +93,7 @@ def load_recipes(folder: Path, problems: Problems, bins: Collection[str] | None 
     owners: dict[str, str] = {}
     categories: dict[str, str] = {}
     for path in files:
-        s = open_file(path, problems)
+        s = open_file(path, problems, empty="write the recipe into it, or remove the file from the folder")
         if not s.valid:
             continue
         r = load(path, s)
