@@ -95,6 +95,37 @@ def _matrix(src: str, d: dict[str, Any], key: str, shape: tuple[int, ...]) -> np
     return a
 
 
+def _vector(src: str, d: dict[str, Any], key: str, lengths: tuple[int, ...]) -> np.ndarray:
+    """A flat list of finite numbers whose length is one of ``lengths``."""
+    v = d.get(key)
+    try:
+        a = np.array(v, dtype=float)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.ndim != 1 or len(a) not in lengths or not np.all(np.isfinite(a)):
+        raise CalibFileError(f"{src}: {key}: must be a list of {', '.join(map(str, lengths[:-1]))} or "
+                             f"{lengths[-1]} finite numbers, got {v!r:.60}")
+    return a
+
+
+def _list(src: str, d: dict[str, Any], key: str) -> list[Any]:
+    v = d.get(key)
+    if v is None:
+        return []
+    if not isinstance(v, list):
+        raise CalibFileError(f"{src}: {key}: must be a list, got {v!r:.60}")
+    return v
+
+
+def _mapping(src: str, d: dict[str, Any], key: str) -> dict[str, Any]:
+    v = d.get(key)
+    if v is None:
+        return {}
+    if not isinstance(v, dict):
+        raise CalibFileError(f"{src}: {key}: must be a mapping, got {v!r:.60}")
+    return v
+
+
 def _rotation(src: str, key: str, R: np.ndarray) -> None:
     err = float(np.max(np.abs(R.T @ R - np.eye(3))))
     if err > ORTHO_TOL:
@@ -152,14 +183,15 @@ def from_dict(d: Any, src: str = "(calibration)") -> CalibFile:
     if method not in ("paper", "joint"):
         raise CalibFileError(f"{src}: method: must be paper or joint, got {method!r}")
     residuals = []
-    for i, r in enumerate(d.get("residuals") or []):
+    for i, r in enumerate(_list(src, d, "residuals")):
         try:
             residuals.append(TouchResidual(str(r["name"]), str(r["stage"]), tuple(r["board_xy"]),
                                            tuple(r["vector_mm"]), float(r["norm_mm"])))
         except (KeyError, TypeError, ValueError):
-            raise CalibFileError(f"{src}: residuals[{i}]: malformed entry") from None
-    result = CalibResult(method, T_BR, T_UR, theta, Ke, L1, L2, e0, e1, e2, residuals,
-                         [str(w) for w in d.get("warnings") or []])
+            raise CalibFileError(f"{src}: residuals[{i}]: malformed entry (needs name, stage, board_xy, "
+                                 "vector_mm, norm_mm)") from None
+    warnings = _list(src, d, "warnings")
+    result = CalibResult(method, T_BR, T_UR, theta, Ke, L1, L2, e0, e1, e2, residuals, [str(w) for w in warnings])
     cam = None
     cd = d.get("camera")
     if cd is not None:
@@ -169,31 +201,55 @@ def from_dict(d: Any, src: str = "(calibration)") -> CalibFile:
         K = _matrix(cs, cd, "K", (3, 3))
         if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0):
             raise CalibFileError(f"{cs}: K: not a camera matrix (fx, fy > 0, last row [0, 0, 1])")
-        dist = np.array(cd.get("dist", []), dtype=float).ravel()
-        if len(dist) not in (4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)):
-            raise CalibFileError(f"{cs}: dist: must be 4, 5, 8, 12 or 14 finite coefficients, got {len(dist)}")
+        dist = _vector(cs, cd, "dist", (4, 5, 8, 12, 14))  # OpenCV's distortion models
         R = _matrix(cs, cd, "R_board", (3, 3))
         _rotation(cs, "R_board", R)
         t = _matrix(cs, cd, "t_board_mm", (3,))
         size = cd.get("image_size")
-        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        if not (isinstance(size, list) and len(size) == 2
+                and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
             raise CalibFileError(f"{cs}: image_size: must be [width, height] in pixels, got {size!r}")
-        cam = CameraModel(K, dist, (size[0], size[1]), R, t, float(cd.get("rms_px") or 0.0))
+        rms = _number(cs, cd, "rms_px") if cd.get("rms_px") is not None else 0.0
+        cam = CameraModel(K, dist, (size[0], size[1]), R, t, rms)
     return CalibFile(result, cam, str(d.get("created_utc", "")), str(d.get("software", "")),
-                     d.get("inputs") or {}, d.get("validation"), wrap, src)
+                     _mapping(src, d, "inputs"), _mapping(src, d, "validation") or None, wrap, src)
+
+
+def _syntax(exc: Exception) -> str:
+    """Where and what, on one line, for a JSON or YAML syntax error."""
+    if isinstance(exc, json.JSONDecodeError):
+        return f"line {exc.lineno}, column {exc.colno}: {exc.msg}"
+    if isinstance(exc, yaml.MarkedYAMLError) and exc.problem_mark is not None:
+        return f"line {exc.problem_mark.line + 1}, column {exc.problem_mark.column + 1}: {exc.problem}"
+    if isinstance(exc, yaml.reader.ReaderError):
+        return f"character #x{exc.character:04x} at offset {exc.position} is not allowed (a binary or damaged file?)"
+    return "nested too deeply" if isinstance(exc, RecursionError) else str(exc).replace("\n", " ")
 
 
 def load_calibration(path: str | Path) -> CalibFile:
-    """Read and validate a calibration file; raises CalibFileError with a clear reason."""
+    """Read and validate a calibration file; raises CalibFileError with a clear reason and what to do."""
     path = Path(path)
+    prev = path.with_name(path.name + ".prev")
+    redo = "recalibrate (`cell calibrate solve TOUCHES.yaml --camera CAMERA.yaml --write`)" + \
+        (f" or put back the previous calibration {prev}" if prev.exists() else "")
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_bytes().decode("utf-8")
     except FileNotFoundError:
         raise CalibFileError(f"{path}: no calibration file — run `cell calibrate solve ... --write` first") from None
     except OSError as exc:
         raise CalibFileError(f"{path}: cannot read: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise CalibFileError(f"{path}: not a calibration file: byte {exc.start} is not UTF-8 text (a binary or "
+                             f"damaged file?); {redo}") from None
+    if not text.strip():
+        raise CalibFileError(f"{path}: the calibration file is empty; {redo}")
+    kind = "JSON" if path.suffix.lower() == ".json" else "YAML"
     try:
-        d = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise CalibFileError(f"{path}: not valid {'JSON' if path.suffix.lower() == '.json' else 'YAML'}: {exc}") from None
-    return from_dict(d, str(path))
+        d = json.loads(text) if kind == "JSON" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError, ValueError, RecursionError) as exc:
+        # ValueError: a YAML value its own tag cannot hold (``!!int abc``)
+        raise CalibFileError(f"{path}: not valid {kind}: {_syntax(exc)}; {redo}") from None
+    try:
+        return from_dict(d, str(path))
+    except CalibFileError as exc:
+        raise CalibFileError(f"{exc}; {redo}") from None
