@@ -41,13 +41,14 @@ def _spawn_sim(scenario: str, seed: int | None, truth: Path, log: Path) -> tuple
 
 
 def _calibration(cfg: Config, scenario: Any, recalibrate: bool, log: Any) -> None:
-    from cell.calib.calfile import CalibFileError, load_calibration, write_calibration
+    from cell.calib.calfile import CalibFileError, write_calibration
+    from cell.calib.plausible import load_for_cell
 
     from cell.bench.simcalib import chain_error, run_sim_calibration, scenario_digest
 
     if not recalibrate:
         try:
-            old = load_calibration(cfg.paths.calibration)
+            old = load_for_cell(cfg.paths.calibration, cfg)
             if old.inputs.get("scenario_digest") == scenario_digest(scenario):
                 return
             log.info("calibration.stale", path=str(cfg.paths.calibration),

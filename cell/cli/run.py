@@ -21,7 +21,21 @@ def cmd_check(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     resolve_profiles(driven(cfg.devices.values()))  # a device's register profile is checked too
     print(summary(cfg))
+    print(_calibration_line(cfg))
     return 0
+
+
+def _calibration_line(cfg: Config) -> str:
+    """The calibration the cell would run with: told, not a configuration error (a new cell has none)."""
+    from cell.calib.calfile import CalibFileError
+    from cell.calib.plausible import load_for_cell
+
+    try:
+        cf = load_for_cell(cfg.paths.calibration, cfg)
+    except CalibFileError as exc:
+        return "  calibration NOT usable, the cell will not sort until it is fixed:\n" + \
+            "\n".join(f"    {line}" for line in str(exc).splitlines())
+    return f"  calibration {cf.path}: OK ({cf.result.method}, {cf.created_utc or 'undated'})"
 
 
 def cmd_run(args: argparse.Namespace) -> int:

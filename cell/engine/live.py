@@ -160,15 +160,14 @@ class DriverPlant:
         self.modbus.stop()
 
 
-def _runtime(cfg: Config, plant: DriverPlant, record: Path | None, synthetic: bool = False):  # noqa: ANN202
+def _runtime(cfg: Config, plant: DriverPlant, record: Path | None, calib: Any):  # noqa: ANN202
+    """``calib`` as the caller loaded it (once: an unusable file is logged once)."""
     from cell.engine.runtime import CellRuntime
     from cell.engine.wiring import build_controller
-    from cell.engine.calibration import load_calibration_or_none
 
-    calib = None if synthetic else load_calibration_or_none(cfg)
-    ctl = build_controller(cfg, calib, synthetic=synthetic)
+    ctl = build_controller(cfg, calib, synthetic=False)
     return CellRuntime(cfg, plant, ctl, record=record,
-                       header={"config": cfg, "calibration": calib, "synthetic": synthetic})
+                       header={"config": cfg, "calibration": calib, "synthetic": False})
 
 
 def build_hardware(cfg: Config, args: argparse.Namespace, record: Path | None):  # noqa: ANN201
@@ -178,7 +177,7 @@ def build_hardware(cfg: Config, args: argparse.Namespace, record: Path | None): 
     cam = cfg.device(CameraSpec)
     vision = build_vision(cfg, calib, cam.source) if calib is not None and cam is not None else None
     ke = calib.result.Ke if calib is not None else 0.0
-    return _runtime(cfg, DriverPlant(cfg, vision=vision, ke_mm_per_count=ke), record)
+    return _runtime(cfg, DriverPlant(cfg, vision=vision, ke_mm_per_count=ke), record, calib)
 
 
 def build_live(cfg: Config, args: argparse.Namespace, record: Path | None):  # noqa: ANN201
@@ -190,4 +189,4 @@ def build_live(cfg: Config, args: argparse.Namespace, record: Path | None):  # n
     vision = build_vision(cfg, calib, f"net:{s.host}:{s.frame_port}") if calib is not None else None
     plant = DriverPlant(cfg, modbus_tcp=(s.host, s.modbus_port), robot_addr=(s.host, s.robot_port),
                         vision=vision, ke_mm_per_count=calib.result.Ke if calib is not None else 0.0)
-    return _runtime(cfg, plant, record)
+    return _runtime(cfg, plant, record, calib)
