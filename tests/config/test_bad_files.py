@@ -2,7 +2,6 @@
 what to do) from `cell check` and from the loader, never a traceback."""
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import pytest
@@ -10,15 +9,6 @@ import pytest
 from cell.cli.main import main
 from cell.config.dsl import Problems, open_file
 from cell.config.loader import ConfigError, load_config
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture()
-def cellcopy(tmp_path: Path) -> Path:
-    shutil.copy(ROOT / "cell.yaml", tmp_path / "cell.yaml")
-    shutil.copytree(ROOT / "recipes", tmp_path / "recipes")
-    return tmp_path
 
 
 def _check(cfg: Path, capsys: pytest.CaptureFixture[str]) -> str:

@@ -1,7 +1,6 @@
 """The configuration DSL: the shipped files pass; broken files give file:line:col + option + rule."""
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import pytest
@@ -9,13 +8,6 @@ import pytest
 from cell.config.loader import ConfigError, load_config
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture()
-def cellcopy(tmp_path: Path) -> Path:
-    shutil.copy(ROOT / "cell.yaml", tmp_path / "cell.yaml")
-    shutil.copytree(ROOT / "recipes", tmp_path / "recipes")
-    return tmp_path
 
 
 def test_shipped_configuration_is_valid() -> None:
