@@ -94,8 +94,7 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
             time.sleep(0.1)
         rt.submit(CommandKind.START)
         stats = rt.run(duration_s=seconds, install_signals=True)
-        if writer is not None:
-            writer.close()
+        writer.close()
         status = cell_status(rt).as_dict()
     finally:
         if proc.poll() is None:

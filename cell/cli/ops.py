@@ -144,7 +144,11 @@ def format_status(s: Mapping[str, Any]) -> str:
     if isinstance(picks, list):
         lines.append(f"last picks: {len(picks)}" + ("" if picks else " (none yet)"))
         lines += [f"  {_fmt_entry(p)}" for p in picks[-5:]]
-    known = {"state", "fault", "scan", "devices", "targets", "last_picks"}
+    st = s.get("statistics")
+    if isinstance(st, Mapping):
+        lines.append(f"statistics: OFF — {st.get('error') or 'the database is unusable'}" if st.get("on") is False
+                     else f"statistics: on  {_fmt_items(st, skip=('on',))}")
+    known = {"state", "fault", "scan", "devices", "targets", "last_picks", "statistics"}
     for k, v in s.items():
         if k not in known and v is not None:
             lines.append(f"{k}: {_fmt_entry(v)}")

@@ -62,7 +62,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     ops = None
     if not args.no_api:
         from cell.service.api import attach_ops
-        ops = attach_ops(rt, cfg, on_reload=lambda recipes: _stage_recipes(rt, recipes))
+        ops = attach_ops(rt, cfg, on_reload=lambda recipes: _stage_recipes(rt, recipes), statistics=writer.status)
     if args.start:
         rt.submit(CommandKind.START)
     try:
@@ -70,24 +70,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         if ops is not None:
             ops.close()
-        if writer is not None:
-            writer.close()
+        writer.close()
     if args.summary:
         from cell.service.status import cell_status
 
-        print(json.dumps({"status": cell_status(rt).as_dict(), "scan": stats.as_dict()}, default=str))
+        status = cell_status(rt, statistics=writer.status()).as_dict()
+        print(json.dumps({"status": status, "scan": stats.as_dict()}, default=str))
     return 0
 
 
 def _stats_writer(cfg: Config, rt: CellRuntime):  # noqa: ANN202
-    """Every pick and every target into SQLite, off the scan (the event sink's thread)."""
+    """Every pick and every target into SQLite, off the scan (the event sink's thread).  The file is
+    opened in the writer's thread: an unusable one is logged once and the cell runs without."""
     from cell.service.stats import StatsWriter
 
-    try:
-        writer = StatsWriter(cfg.paths.stats_db).start()
-    except OSError as exc:
-        rt.log.error("stats.unavailable", path=str(cfg.paths.stats_db), error=str(exc))
-        return None
+    writer = StatsWriter(cfg.paths.stats_db, log=rt.log).start()
     rt.sink.handlers.append(writer.on_event)
     return writer
 

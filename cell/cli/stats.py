@@ -87,23 +87,24 @@ def cmd_stats(args: argparse.Namespace) -> int:
     if not db.exists():
         print(f"cell stats: no statistics database at {db}", file=sys.stderr)
         return 1
-    conn = st.connect(db)
     try:
-        summ = st.summarize(conn, args.since, args.until)
+        summ, rows = st.read(db, lambda conn: (st.summarize(conn, args.since, args.until),
+                                               st.pick_rows(conn, args.since, args.until) if args.csv else []))
+    except st.StatsDBError as exc:
+        print(f"cell stats: {exc}", file=sys.stderr)
+        return 1
+    if args.csv:
+        buf = io.StringIO(newline="")
+        w = csv.writer(buf)
+        w.writerow(st.PICK_COLUMNS)
+        w.writerows(rows)
+        write_text_atomic(args.csv, buf.getvalue())
+    if args.json:
+        print(json.dumps(summ.as_dict(), indent=2, sort_keys=True))
+    else:
+        print(format_summary(summ))
         if args.csv:
-            buf = io.StringIO(newline="")
-            w = csv.writer(buf)
-            w.writerow(st.PICK_COLUMNS)
-            w.writerows(st.pick_rows(conn, args.since, args.until))
-            write_text_atomic(args.csv, buf.getvalue())
-        if args.json:
-            print(json.dumps(summ.as_dict(), indent=2, sort_keys=True))
-        else:
-            print(format_summary(summ))
-            if args.csv:
-                print(f"\npicks written to {args.csv}")
-    finally:
-        conn.close()
+            print(f"\npicks written to {args.csv}")
     return 0
 
 
@@ -162,11 +163,7 @@ def write_report(db: Path, out: Path, since: float | None = None,
                  until: float | None = None) -> None:
     import matplotlib.pyplot as plt
 
-    conn = st.connect(db)
-    try:
-        fig, summ = render_figure(conn, since, until)
-    finally:
-        conn.close()
+    fig, summ = st.read(db, lambda conn: render_figure(conn, since, until))
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     plt.close(fig)
@@ -193,7 +190,11 @@ def cmd_report(args: argparse.Namespace) -> int:
     if out.suffix.lower() not in (".png", ".html", ".htm"):
         print("cell report: --out must end in .html or .png", file=sys.stderr)
         return 2
-    write_report(db, out, args.since, args.until)
+    try:
+        write_report(db, out, args.since, args.until)
+    except st.StatsDBError as exc:
+        print(f"cell report: {exc}", file=sys.stderr)
+        return 1
     print(f"report written to {out}")
     return 0
 

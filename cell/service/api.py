@@ -630,15 +630,18 @@ class RuntimeHandler:
 
     ``on_reload(recipes) -> generation`` stages validated recipes for the next pick boundary;
     ``stats() -> dict`` serves the statistics.  Either may be None (the API then says so).
+    ``statistics() -> dict`` is the statistics writer's state for the status (on, or off and why).
     """
 
     def __init__(self, runtime: CellRuntime, cfg: Config, *,
                  on_reload: Callable[[tuple[Any, ...]], int] | None = None,
-                 stats: Callable[[], dict[str, Any]] | None = None, max_pending: int = 64):
+                 stats: Callable[[], dict[str, Any]] | None = None, max_pending: int = 64,
+                 statistics: Callable[[], Mapping[str, Any]] | None = None):
         self.runtime = runtime
         self.cfg = cfg
         self.on_reload = on_reload
         self._stats = stats
+        self._statistics = statistics
         self.max_pending = max_pending
         self._reload_lock = threading.Lock()
         self.log = get_logger()
@@ -692,7 +695,8 @@ class RuntimeHandler:
 
     def cell_status(self) -> CellStatus:
         return cell_status(self.runtime, last_refusal=self.last_refusal, calibration=self.calibration,
-                           recipes_reload=self.last_reload)
+                           recipes_reload=self.last_reload,
+                           statistics=self._statistics() if self._statistics is not None else None)
 
     def status(self) -> dict[str, Any]:
         return self.cell_status().as_dict()
@@ -700,6 +704,9 @@ class RuntimeHandler:
     def stats(self) -> dict[str, Any]:
         if self._stats is None:
             raise ApiError("statistics are not available in this cell")
+        writer = self._statistics() if self._statistics is not None else {}
+        if writer.get("on") is False:
+            raise ApiError(f"statistics are off: {writer.get('error', 'the database is unusable')}")
         return self._stats()
 
     def submit(self, cmd: Command) -> dict[str, Any]:
@@ -759,13 +766,12 @@ def stats_from_db(path: Path | str) -> Callable[[], dict[str, Any]]:
     """A ``stats`` callable over the statistics database (a short-lived connection per call,
     so it never shares one with the writer thread)."""
     def stats() -> dict[str, Any]:
-        from cell.service.stats import connect, summarize
+        from cell.service.stats import StatsDBError, read, summarize
 
-        conn = connect(path)
         try:
-            return summarize(conn).as_dict()
-        finally:
-            conn.close()
+            return read(path, lambda conn: summarize(conn).as_dict())
+        except StatsDBError as exc:
+            raise ApiError(f"statistics are off: {exc}") from None
     return stats
 
 
@@ -784,13 +790,14 @@ class Ops:
                  sighup: bool = True, check_s: float = 0.25,
                  tcp_port: int | None = None, token_file: Path | str | None = None,
                  on_reload: Callable[[tuple[Any, ...]], int] | None = None,
-                 stats: Callable[[], dict[str, Any]] | None = None):
+                 stats: Callable[[], dict[str, Any]] | None = None,
+                 statistics: Callable[[], Mapping[str, Any]] | None = None):
         from cell.service.sdnotify import Notifier, WatchdogPinger
 
         self.runtime = runtime
         if stats is None and cfg.paths.stats_db is not None:
             stats = stats_from_db(cfg.paths.stats_db)
-        self.handler = RuntimeHandler(runtime, cfg, on_reload=on_reload, stats=stats)
+        self.handler = RuntimeHandler(runtime, cfg, on_reload=on_reload, stats=stats, statistics=statistics)
         if socket_path is None:  # same rule as the clients: $CELL_SOCKET over the configuration
             socket_path = os.environ.get("CELL_SOCKET") or cfg.paths.socket
         self.server = ApiServer(socket_path,

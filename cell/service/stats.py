@@ -14,15 +14,19 @@ detected on the belt (targets seen), G the successful picks, T the period (repor
 from __future__ import annotations
 
 import math
+import os
 import queue
 import sqlite3
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping, TypeVar
+
+from cell.core.log import get_logger
 
 SCHEMA_VERSION = 1
+R = TypeVar("R")
 PHASES = ("approach", "descend", "grasp", "verify", "lift", "place", "release", "retreat")
 
 _SCHEMA = f"""
@@ -62,21 +66,83 @@ TARGET_COLUMNS = ("t", "t_first", "target_id", "label", "category", "confidence"
                   "reason", "hits", "attempts", "width_mm", "length_mm")
 
 
+class StatsDBError(Exception):
+    """The statistics database cannot be used; the message names the file and what to do."""
+
+
+def _unusable(path: Path, exc: BaseException) -> StatsDBError:
+    text = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+    if isinstance(exc, OSError) or (isinstance(exc, sqlite3.OperationalError)
+                                    and any(w in text for w in ("unable to open", "readonly", "read-only"))):
+        todo = "check that its folder exists and that the cell's user may write there"
+    elif isinstance(exc, sqlite3.OperationalError) and "locked" in text:
+        todo = "another process holds it locked: stop it, or give the cell its own file (paths.stats_db)"
+    else:
+        todo = f"it is damaged or not a statistics database: move it aside (`mv {path} {path}.bad`) and the cell " \
+               "starts a new one"
+    return StatsDBError(f"{path}: statistics database unusable ({text}); {todo}")
+
+
+def _check_file(conn: sqlite3.Connection, p: Path) -> None:
+    """Raise StatsDBError for a file that opened but cannot be this database (cheap: no full scan).
+    Called before the schema is created: tables that do not exist yet are fine."""
+    wal = p.with_name(p.name + "-wal")
+    pages, page_size = (conn.execute(f"PRAGMA {k}").fetchone()[0] for k in ("page_count", "page_size"))
+    if (not wal.exists() or wal.stat().st_size == 0) and p.stat().st_size < pages * page_size:
+        # without a write-ahead log the file holds every page its header counts; a copy cut short does not
+        raise StatsDBError(f"{p}: statistics database truncated ({p.stat().st_size} of {pages * page_size} bytes); "
+                           f"move it aside (`mv {p} {p}.bad`) and the cell starts a new one")
+    why = ""
+    for table, wanted in (("picks", PICK_COLUMNS), ("targets", TARGET_COLUMNS)):
+        have = {r[1] for r in conn.execute(f"PRAGMA table_info({table})")}
+        missing = [c for c in wanted if c not in have]
+        if have and missing:
+            why = why or f"its {table} table has no column {missing[0]}"
+    if conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'meta'").fetchone():
+        row = conn.execute("SELECT value FROM meta WHERE key = 'schema'").fetchone()
+        if row is not None and row[0] != str(SCHEMA_VERSION):
+            why = why or f"schema {row[0]}, this cell writes {SCHEMA_VERSION}"
+    if why:
+        raise StatsDBError(f"{p}: not this cell's statistics database ({why}); give the cell another file "
+                           f"(paths.stats_db) or move this one aside (`mv {p} {p}.bad`)")
+
+
 def connect(path: str | Path, synchronous: str = "FULL") -> sqlite3.Connection:
-    """Open (and create) the statistics database in WAL mode."""
+    """Open (and create) the statistics database in WAL mode; StatsDBError when it is unusable."""
     if synchronous not in ("NORMAL", "FULL", "EXTRA"):
         raise ValueError("synchronous must be NORMAL, FULL or EXTRA")
     p = Path(path)
-    if p.parent and not p.parent.exists():
+    try:
         p.parent.mkdir(parents=True, exist_ok=True)
-    conn = sqlite3.connect(str(p), timeout=10.0, isolation_level=None,
-                           check_same_thread=False)
-    conn.execute("PRAGMA journal_mode=WAL")
-    conn.execute(f"PRAGMA synchronous={synchronous}")
-    conn.execute("PRAGMA busy_timeout=10000")
-    conn.executescript(_SCHEMA)
-    conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema', ?)", (str(SCHEMA_VERSION),))
+        conn = sqlite3.connect(str(p), timeout=10.0, isolation_level=None, check_same_thread=False)
+    except (OSError, sqlite3.Error) as exc:
+        raise _unusable(p, exc) from None
+    try:
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute(f"PRAGMA synchronous={synchronous}")
+        conn.execute("PRAGMA busy_timeout=10000")
+        _check_file(conn, p)
+        conn.executescript(_SCHEMA)
+        conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema', ?)", (str(SCHEMA_VERSION),))
+    except (sqlite3.Error, OSError, StatsDBError) as exc:
+        conn.close()
+        if isinstance(exc, StatsDBError):
+            raise
+        raise _unusable(p, exc) from None
     return conn
+
+
+def read(path: str | Path, reader: Callable[[sqlite3.Connection], R]) -> R:
+    """``reader(conn)`` on a short-lived connection; StatsDBError names the file when it is unusable
+    (a damaged page is often found only by the query that reads it)."""
+    p = Path(path)
+    conn = connect(p)
+    try:
+        return reader(conn)
+    except sqlite3.DatabaseError as exc:
+        raise _unusable(p, exc) from None
+    finally:
+        conn.close()
 
 
 def _wall_from_mono(t_ns: int) -> float:
@@ -186,26 +252,45 @@ class StatsDB:
 
 
 class StatsWriter:
-    """Background thread that stores events; ``submit`` never blocks the scan."""
+    """Background thread that stores events; ``submit`` never blocks the scan.
 
-    def __init__(self, path: str | Path, maxsize: int = 10000, **db_kwargs: Any) -> None:
+    The database is opened in the thread, so a damaged or locked file never holds up the
+    cell's start: when it cannot be used the cell runs on without statistics, ``status()``
+    says so and one ``stats.unavailable`` event goes to the log.
+    """
+
+    def __init__(self, path: str | Path, maxsize: int = 10000, log: Any = None, **db_kwargs: Any) -> None:
         self.path = Path(path)
         self._db_kwargs = db_kwargs
         self._q: queue.Queue[Any] = queue.Queue(maxsize)
         self._thread: threading.Thread | None = None
+        self.log = log if log is not None else get_logger()
         self.dropped = 0  # queue full: events lost (counted, reported)
         self.written = 0
         self.errors = 0
         self.last_error = ""
-        self._ready = threading.Event()
+        self.unusable = ""  # why the database cannot be used ("" while it can)
+        self._opened = threading.Event()
 
     def start(self) -> "StatsWriter":
         self._thread = threading.Thread(target=self._run, name="stats-writer", daemon=True)
         self._thread.start()
-        self._ready.wait(10.0)
         return self
 
+    def wait_open(self, timeout: float = 10.0) -> bool:
+        """True once the thread has opened the database or found it unusable."""
+        return self._opened.wait(timeout)
+
+    def status(self) -> dict[str, Any]:
+        """For the cell's status: on (with counts) or off (with why and what to do)."""
+        if self.unusable:
+            return {"on": False, "path": str(self.path), "error": self.unusable}
+        return {"on": True, "path": str(self.path), "written": self.written, "errors": self.errors,
+                "dropped": self.dropped, "last_error": self.last_error}
+
     def submit(self, event: Any) -> bool:
+        if self.unusable:
+            return False
         try:
             self._q.put_nowait(event)
             return True
@@ -224,18 +309,27 @@ class StatsWriter:
         done = threading.Event()
         if not self.submit(done):
             return False
-        return done.wait(timeout)
+        return done.wait(timeout) and not self.unusable
 
     def close(self, timeout: float = 10.0) -> None:
         if self._thread is None:
             return
-        self._q.put(None)
-        self._thread.join(timeout)
+        if self._thread.is_alive():  # a finished thread drains nothing: a full queue would block here
+            self._q.put(None)
+            self._thread.join(timeout)
         self._thread = None
 
     def _run(self) -> None:
-        db = StatsDB(self.path, **self._db_kwargs)
-        self._ready.set()
+        try:
+            db = StatsDB(self.path, **self._db_kwargs)
+        except StatsDBError as exc:
+            self.unusable = str(exc)
+            self.log.error("stats.unavailable", path=str(self.path), error=str(exc),
+                           effect="the cell runs without statistics")
+            self._opened.set()
+            self._release_waiters()
+            return
+        self._opened.set()
         try:
             while True:
                 ev = self._q.get()
@@ -250,8 +344,21 @@ class StatsWriter:
                 except (sqlite3.Error, KeyError, TypeError, ValueError) as e:
                     self.errors += 1
                     self.last_error = f"{type(e).__name__}: {e}"
+                    if self.errors == 1:  # once: a full disk must not flood the log
+                        self.log.error("stats.write_failed", path=str(self.path), error=self.last_error,
+                                       effect="this record is lost; later ones are tried, counted in status")
         finally:
             db.close()
+
+    def _release_waiters(self) -> None:
+        """Drop what was queued before the database was found unusable; wake any flush()."""
+        while True:
+            try:
+                ev = self._q.get_nowait()
+            except queue.Empty:
+                return
+            if isinstance(ev, threading.Event):
+                ev.set()
 
 
 # -------------------------------------------------------------------- figures

@@ -81,6 +81,7 @@ class CellStatus:
     last_refusal: Refusal | None = None
     calibration: Mapping[str, Any] | None = None  # progress of `cell calibrate guide`
     recipes_reload: Mapping[str, Any] | None = None  # outcome of the latest reload request
+    statistics: Mapping[str, Any] | None = None  # the statistics writer: on (counts) or off (why)
 
     def as_dict(self) -> dict[str, Any]:
         """Plain JSON values: enums by their lower-case name, tuples as lists."""
@@ -98,6 +99,7 @@ class CellStatus:
             "last_refusal": _plain(self.last_refusal),
             "calibration": self.calibration,
             "recipes_reload": self.recipes_reload,
+            "statistics": self.statistics,
         }
 
 
@@ -113,7 +115,8 @@ def _plain(obj: Any) -> Any:
 
 def cell_status(rt: CellRuntime, *, last_refusal: Refusal | None = None,
                 calibration: Mapping[str, Any] | None = None,
-                recipes_reload: Mapping[str, Any] | None = None) -> CellStatus:
+                recipes_reload: Mapping[str, Any] | None = None,
+                statistics: Mapping[str, Any] | None = None) -> CellStatus:
     """The status of ``rt`` now; call from any thread (it only reads)."""
     ctl = rt.ctl
     f = ctl.cell.fault
@@ -131,4 +134,5 @@ def cell_status(rt: CellRuntime, *, last_refusal: Refusal | None = None,
         last_refusal=last_refusal,
         calibration=calibration,
         recipes_reload=recipes_reload,
+        statistics=statistics,
     )
