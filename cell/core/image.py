@@ -76,6 +76,17 @@ class RobotIn:
     last_error: str = ""
     health: Health = Health.OFFLINE
     age_ns: int = -1  # how old the position was when this snapshot was taken; -1: unknown
+    # the latest moves that will not run, oldest first: (seq, why) for each move the driver
+    # refused or the robot answered with an error; `refused` and `errors` only count them
+    refusals: tuple[tuple[int, str], ...] = ()
+
+
+REFUSALS_KEPT = 16  # RobotIn.refusals holds this many: more than a scan ever sees at once
+
+
+def add_refusal(kept: tuple[tuple[int, str], ...], seq: int, why: str) -> tuple[tuple[int, str], ...]:
+    """``kept`` with (seq, why) appended, the oldest dropped beyond REFUSALS_KEPT."""
+    return (kept + ((seq, why),))[-REFUSALS_KEPT:]
 
 
 @dataclass(frozen=True, slots=True)

@@ -56,7 +56,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
-from cell.core.image import Health, RobotCommand, RobotIn, RobotOp
+from cell.core.image import Health, RobotCommand, RobotIn, RobotOp, add_refusal
 from cell.core.robot_queue import MOVES as _MOVES
 from cell.core.robot_queue import CommandQueue
 from cell.io import robot_protocol as rp
@@ -151,6 +151,7 @@ class _State:
     errors: int = 0
     last_error: str = ""
     last_error_ns: int = -(10**18)
+    refusals: tuple[tuple[int, str], ...] = ()  # RobotIn.refusals: which moves will not run
     w1_deadline_ns: int = 0  # > 0 while a w1 move is in flight
     awaiting: tuple[int, int] | None = None  # (seq, deadline_ns) of an emulated w1 move
     target: tuple[float, float, float, float] | None = None  # last accepted w0 target
@@ -222,6 +223,7 @@ class RobotDriver:
                 self._st.refused += 1
                 self._st.last_error = (f"{rp.FAULT_REFUSED}: seq {c.seq} {c.op.value}: queue full "
                                        f"({self._cq.max_moves} moves waiting)")
+                self._st.refusals = add_refusal(self._st.refusals, c.seq, self._st.last_error)
         self._wake.set()
 
     def snapshot(self) -> RobotIn:
@@ -240,7 +242,7 @@ class RobotDriver:
             return RobotIn(x=s.x, y=s.y, z=s.z, r=s.r, t_ns=s.t_ns, moving=s.moving,
                            powered=s.powered, acked_seq=s.acked_seq, refused=s.refused,
                            errors=s.errors, last_error=s.last_error, health=health,
-                           age_ns=now - s.t_ns if s.have_pos else -1)
+                           age_ns=now - s.t_ns if s.have_pos else -1, refusals=s.refusals)
 
     def pending(self) -> int:
         """Commands queued or being sent (for tests and tools)."""
@@ -254,11 +256,14 @@ class RobotDriver:
                     "errors": self._st.errors}
 
     # ---- driver thread ---------------------------------------------------------------
-    def _fault(self, name: str, detail: str, count: bool = True) -> None:
+    def _fault(self, name: str, detail: str, count: bool = True, seq: int | None = None) -> None:
+        """Name a fault in last_error; ``seq``: it means that move will not run."""
         with self._lock:
             if count:
                 self._st.errors += 1
             self._st.last_error = f"{name}: {detail}"
+            if seq is not None:
+                self._st.refusals = add_refusal(self._st.refusals, seq, self._st.last_error)
             if name != rp.FAULT_REFUSED:
                 self._st.last_error_ns = self.clock()
 
@@ -335,7 +340,8 @@ class RobotDriver:
                     except Exception as e:  # a nonsense command must not kill the driver
                         with self._lock:
                             self._st.refused += 1
-                        self._fault(rp.FAULT_REFUSED, f"bad command {str(cmd)[:80]}: {e!r}", count=False)
+                        self._fault(rp.FAULT_REFUSED, f"bad command {str(cmd)[:80]}: {e!r}", count=False,
+                                    seq=cmd.seq if cmd.op in _MOVES else None)
                     finally:
                         with self._lock:
                             self._busy = False
@@ -444,7 +450,7 @@ class RobotDriver:
             if target is None or why:
                 with self._lock:
                     self._st.refused += 1
-                self._fault(rp.FAULT_REFUSED, f"seq {cmd.seq} {cmd.op.value}: {why}", count=False)
+                self._fault(rp.FAULT_REFUSED, f"seq {cmd.seq} {cmd.op.value}: {why}", count=False, seq=cmd.seq)
                 return
             emulate = cmd.wait and not self.wait_on_wire
             text = rp.format_move("MA", *target, f=cmd.speed_pct, a=cmd.accel_pct,
@@ -492,4 +498,5 @@ class RobotDriver:
             if cmd.op is RobotOp.POWER and reply.ok:
                 s.powered = cmd.on
         if not reply.ok:
-            self._fault(reply.fault, f"seq {cmd.seq} {text} -> {_what(reply)}")
+            self._fault(reply.fault, f"seq {cmd.seq} {text} -> {_what(reply)}",
+                        seq=cmd.seq if target is not None else None)

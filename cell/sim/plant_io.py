@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, replace
 from cell.config.devices import RobotSpec
 from cell.config.loader import Config
 from cell.core.image import (Detection, Health, InputImage, OutputImage, RobotCommand, RobotIn, RobotOp, SafetyIn,
-                             VisionIn)
+                             VisionIn, add_refusal)
 from cell.core.robot_queue import CommandQueue
 from cell.kin.fromconfig import workspace_from
 from cell.kin.workspace import Workspace
@@ -52,6 +52,7 @@ class RobotLink:
     errors: int = 0
     last_error: str = ""
     acked: int = 0
+    refusals: tuple[tuple[int, str], ...] = ()  # RobotIn.refusals
     _sample: RobotIn = field(default_factory=RobotIn)
     _next_poll: int = 0
     _free_at: int = 0  # the connection is free from then on
@@ -66,6 +67,7 @@ class RobotLink:
         for c in self._cq.submit(cmds):
             self.refused += 1
             self.last_error = f"refused: seq {c.seq} {c.op.value}: queue full ({self.max_queue} moves waiting)"
+            self.refusals = add_refusal(self.refusals, c.seq, self.last_error)
         self._pump(now)
 
     def _pump(self, now: int) -> None:
@@ -81,7 +83,7 @@ class RobotLink:
                 if kind == "poll":
                     x, y, z, r = self.robot.reported_pose()
                     self._sample = RobotIn(x, y, z, r, now, self.robot.moving, True, self.acked, self.refused,
-                                           self.errors, self.last_error, Health.OK, 0)
+                                           self.errors, self.last_error, Health.OK, 0, self.refusals)
                 elif kind == "cmd" and self._execute(cmd):
                     self._inflight = (now, "w1", cmd)  # the server answers once the robot is idle
                     continue
@@ -107,14 +109,16 @@ class RobotLink:
             why = self.workspace.check(c.x, c.y, c.z, c.r)
             if why is not None:
                 self.refused += 1
-                self.last_error = f"refused: {why}"
+                self.last_error = f"refused: seq {c.seq} {c.op.value}: {why}"
+                self.refusals = add_refusal(self.refusals, c.seq, self.last_error)
                 return False
             self.robot.configure(speed=max(1, round(c.speed_pct)), accel=round(c.accel_pct),
                                  decel=round(c.decel_pct), scurve=c.scurve, straight=c.straight)
             res = self.robot.move(c.x, c.y, c.z, c.r)
             if not res.ok:
                 self.errors += 1
-                self.last_error = f"error_reply: {res.reason}"
+                self.last_error = f"error_reply: seq {c.seq} {c.op.value}: {res.reason}"
+                self.refusals = add_refusal(self.refusals, c.seq, self.last_error)
                 return False
             return bool(c.wait)
         return False
@@ -126,9 +130,10 @@ class RobotLink:
             self._next_poll = now + self.poll_ns
         self._pump(now)
         s = self._sample
-        if (s.acked_seq, s.refused, s.errors) != (self.acked, self.refused, self.errors) or s.age_ns != now - s.t_ns:
+        if (s.acked_seq, s.refused, s.errors) != (self.acked, self.refused, self.errors) or s.age_ns != now - s.t_ns \
+                or s.refusals is not self.refusals:
             self._sample = replace(s, acked_seq=self.acked, refused=self.refused, errors=self.errors,
-                                   last_error=self.last_error, age_ns=now - s.t_ns)
+                                   last_error=self.last_error, age_ns=now - s.t_ns, refusals=self.refusals)
         return self._sample
 
 

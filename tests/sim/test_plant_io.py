@@ -52,6 +52,7 @@ def test_a_move_outside_the_configured_workspace_never_reaches_the_robot(plant):
     run(p, now, OutputImage(robot=cmds), 1)
     inp = run(p, now, OutputImage(), 100)
     assert inp.robot.refused == 2 and "refused:" in inp.robot.last_error
+    assert [seq for seq, _ in inp.robot.refusals] == [1, 2] and "frame rule" in inp.robot.refusals[1][1]
     assert p.sim.robot.moves == 0 and p.sim.robot.refusals == 0
     assert (inp.robot.x, inp.robot.y, inp.robot.z) == pytest.approx(CFG.robot.home, abs=0.2)
 

@@ -162,4 +162,5 @@ def test_queue_rules_without_a_robot():
     assert ops.count(RobotOp.MOVE) == 64  # a full queue refuses the newest moves, by name
     s = d.snapshot()
     assert s.refused == 200 - 64 and "queue full" in s.last_error
+    assert [seq for seq, _ in s.refusals] == list(range(1200 - 16, 1200))  # the latest, by seq
     assert [c.seq for c in d._queue if c.op is RobotOp.MOVE] == list(range(1000, 1064))

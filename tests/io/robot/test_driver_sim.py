@@ -147,6 +147,9 @@ def test_workspace_refusal_never_reaches_robot(sim):
     s = d.snapshot()
     assert "frame rule" in s.last_error and s.last_error.startswith("refused:")
     assert model.refusals == 0 and model.moves == 1
+    # which moves will not run, by seq: the controller answers a jog from this
+    assert [seq for seq, _ in s.refusals] == [1, 3]
+    assert "z_floor" in s.refusals[0][1] and s.refusals[1][1] == s.last_error
 
 
 def test_incremental_move_becomes_checked_absolute(sim):
