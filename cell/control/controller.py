@@ -47,6 +47,26 @@ class CalibrationSession:
 _DEVICE_FIELDS = ("encoder", "conveyor", "gripper", "vacuum", "robot")
 _JOG_AXES = {"x": 0, "y": 1, "z": 2, "r": 3}
 _MAX_JOG_MM = 100.0
+# a jog move is answered once the robot driver has sent it (acked_seq) or refused it; a move
+# it never answers (connection lost mid-request) is refused after this long
+JOG_ANSWER_NS = 2_000_000_000
+# the name of the refusal event of each command kind (`<what>.refused`)
+_REFUSAL = {CommandKind.START: "start", CommandKind.RESET: "reset",
+            CommandKind.CALIBRATE: "calib", CommandKind.JOG: "jog", CommandKind.HOME: "jog"}
+
+
+@dataclass(frozen=True, slots=True)
+class PendingJog:
+    """A jog move step has sent, waiting for the robot driver to take or refuse it."""
+
+    robot_seq: int
+    cmd_seq: int
+    deadline_ns: int
+
+
+# What step answers a command: True accepted, False refused (the text says what happened or
+# why not), None: a jog move waiting for the robot driver (answered later, see PendingJog).
+Verdict = tuple[bool | None, str]
 
 
 class Controller:
@@ -73,12 +93,15 @@ class Controller:
         self.picks_ok = 0
         self.picks_failed = 0
         self.last_outcomes: list[PickOutcome] = []
+        self.pending_jogs: list[PendingJog] = []
         planner.set_recipes(self.recipes)
 
     # -- the scan's logic ---------------------------------------------------------------------
     def step(self, inp: InputImage, now_ns: int) -> OutputImage:
         events: list[Event] = []
         robot: list[RobotCommand] = []
+        if self.pending_jogs:
+            self._settle_jogs(inp, now_ns, events)
         for cmd in inp.commands:
             self._command(cmd, inp, now_ns, events, robot)
         self._check_faults(inp, now_ns, events, robot)
@@ -96,39 +119,71 @@ class Controller:
     # -- commands ----------------------------------------------------------------------------
     def _command(self, cmd: Command, inp: InputImage, now: int, events: list[Event],
                  robot: list[RobotCommand]) -> None:
-        cell = self.cell
+        """Execute one operator command; every command but RELOAD gets one answer naming its
+        seq: ``command.accepted`` or ``<what>.refused`` (a jog move: once the driver answers)."""
         k = cmd.kind
-        if k is CommandKind.START:
-            problem = self._start_problem(inp)
-            if problem is not None:
-                reason, detail = problem
-                if cell.current is CellState.IDLE:
-                    self._fault(reason, detail, now, events, robot)
-                else:
-                    events.append(Event("start.refused", (("reason", detail),)))
-            elif cell.fire("start"):
-                self.pause_requested = ""
-                events.append(Event("cell.run", (("seq", cmd.seq),)))
-            else:
-                events.append(Event("start.refused", (("reason", f"cannot start from {cell.state}"),)))
-        elif k is CommandKind.STOP:
-            if cell.current is CellState.RUN:
-                self._stop_motion(now, "stop requested", events, robot)
-                cell.fire("stop")
-                events.append(Event("cell.idle", (("reason", "operator stop"),)))
-        elif k is CommandKind.RESET:
-            gone = self._fault_cause_gone(inp)
-            if cell.try_reset(gone):
-                events.append(Event("fault.reset", ()))
-            else:
-                events.append(Event("reset.refused", (("reason", "the fault's cause is still present" if
-                                                       cell.current is CellState.FAULT else "not in fault"),)))
-        elif k is CommandKind.CALIBRATE:
-            self._calibrate(cmd.arg, inp, now, events)
-        elif k in (CommandKind.JOG, CommandKind.HOME):
-            self._jog(cmd, inp, events, robot)
-        elif k is CommandKind.RELOAD:
+        if k is CommandKind.RELOAD:
             events.append(Event("recipes.pending", (("generation", cmd.arg),)))
+            return
+        if k is CommandKind.START:
+            ok, text = self._start(cmd, inp, now, events, robot)
+        elif k is CommandKind.STOP:
+            ok, text = self._stop(now, events, robot)
+        elif k is CommandKind.RESET:
+            ok, text = self._reset(inp, events)
+        elif k is CommandKind.CALIBRATE:
+            ok, text = self._calibrate(cmd.arg, inp, now, events)
+        else:
+            ok, text = self._jog(cmd, inp, now, events, robot)
+        self._answer(cmd.kind, cmd.seq, ok, text, events)
+
+    @staticmethod
+    def _answer(kind: CommandKind, seq: int, ok: bool | None, text: str, events: list[Event]) -> None:
+        if ok:
+            events.append(Event("command.accepted", (("seq", seq), ("command", kind.value), ("detail", text))))
+        elif ok is False:
+            events.append(Event(f"{_REFUSAL[kind]}.refused", (("reason", text), ("seq", seq))))
+
+    def _start(self, cmd: Command, inp: InputImage, now: int, events: list[Event],
+               robot: list[RobotCommand]) -> Verdict:
+        cell = self.cell
+        state = cell.current
+        if state is CellState.RUN:
+            return False, "the cell is already running"
+        if state is CellState.FAULT:
+            return False, f"the cell is in fault ({self._fault_text()}); clear the cause, then `cell reset`"
+        if state is not CellState.IDLE:
+            return False, f"cannot start from {cell.state}: finish or abort the calibration first"
+        problem = self._start_problem(inp)
+        if problem is not None:
+            reason, detail = problem
+            self._fault(reason, detail, now, events, robot)
+            return False, f"{detail}; the cell is in fault now"
+        cell.fire("start")
+        self.pause_requested = ""
+        events.append(Event("cell.run", (("seq", cmd.seq),)))
+        return True, "the cell is running"
+
+    def _stop(self, now: int, events: list[Event], robot: list[RobotCommand]) -> Verdict:
+        if self.cell.current is not CellState.RUN:
+            return True, f"the cell is not running ({self.cell.state}); nothing to stop"
+        self._stop_motion(now, "stop requested", events, robot)
+        self.cell.fire("stop")
+        events.append(Event("cell.idle", (("reason", "operator stop"),)))
+        return True, "the cell is idle"
+
+    def _reset(self, inp: InputImage, events: list[Event]) -> Verdict:
+        cell = self.cell
+        if cell.current is not CellState.FAULT:
+            return False, f"the cell is not in fault ({cell.state}); nothing to reset"
+        if not cell.try_reset(self._fault_cause_gone(inp)):
+            return False, f"the fault's cause is still present ({self._fault_text()})"
+        events.append(Event("fault.reset", ()))
+        return True, "fault cleared: the cell is idle"
+
+    def _fault_text(self) -> str:
+        f = self.cell.fault
+        return "no reason" if f is None else f.reason.value + (f": {f.detail}" if f.detail else "")
 
     def _start_problem(self, inp: InputImage) -> tuple[FaultReason, str] | None:
         if inp.safety.estop:
@@ -182,6 +237,9 @@ class Controller:
             self._collect_outcome(now, events)
         self.seq += 1
         robot.append(RobotCommand(RobotOp.HALT, self.seq))
+        for p in self.pending_jogs:  # the HALT drops the moves still waiting in the driver
+            self._answer(CommandKind.JOG, p.cmd_seq, False, f"halted ({why}) before the robot driver answered", events)
+        self.pending_jogs = []
         self.jog_gripper = GripperOut(GripperMode.OPEN, self.cfg.tools.max_opening_mm, 0.0)
         self.jog_valve = False
         if self.cfg.belt.on_stop == "stop":
@@ -247,97 +305,119 @@ class Controller:
         events.append(outcome_event(o))
 
     # -- calibration ---------------------------------------------------------------------------
-    def _calibrate(self, arg: str, inp: InputImage, now: int, events: list[Event]) -> None:
+    def _calibrate(self, arg: str, inp: InputImage, now: int, events: list[Event]) -> Verdict:
         cell, cal = self.cell, self.calib
         state = cell.current
         if arg == "begin":
-            if cell.fire("calibrate"):
-                self.calib = CalibrationSession()
-                events.append(Event("calib.step", (("step", 1),)))
-            else:
-                events.append(Event("calib.refused", (("reason", f"calibration starts from idle, not {state.value}"),)))
-            return
-        if arg == "abort":
-            if cell.fire("abort"):
-                events.append(Event("calib.aborted", ()))
-            return
+            if not cell.fire("calibrate"):
+                return False, f"calibration starts from idle, not {state.value}"
+            self.calib = CalibrationSession()
+            events.append(Event("calib.step", (("step", 1),)))
+            return True, "calibration step 1"
         if state not in (CellState.CALIBRATE_1, CellState.CALIBRATE_2, CellState.CALIBRATE_3):
-            events.append(Event("calib.refused", (("reason", "not calibrating: send 'begin' first"),)))
-            return
+            return False, "not calibrating: send 'begin' first"
+        if arg == "abort":
+            cell.fire("abort")
+            events.append(Event("calib.aborted", ()))
+            return True, "calibration aborted; the cell is idle"
         if arg == "capture" and state is CellState.CALIBRATE_1:
             cal.captures += 1
             events.append(Event("calib.capture", (("n", cal.captures), ("encoder", inp.encoder.count))))
-        elif arg.startswith("touch:") and state in (CellState.CALIBRATE_2, CellState.CALIBRATE_3):
+            return True, f"photo {cal.captures} captured"
+        if arg.startswith("touch:") and state in (CellState.CALIBRATE_2, CellState.CALIBRATE_3):
             try:
                 n = int(arg.split(":", 1)[1])
             except ValueError:
                 n = 0
             if not 1 <= n <= 4:
-                events.append(Event("calib.refused", (("reason", f"touch number must be 1..4, got {arg!r}"),)))
-                return
+                return False, f"touch number must be 1..4, got {arg!r}"
             if inp.robot.health is not Health.OK or inp.encoder.health is not Health.OK:
-                events.append(Event("calib.refused", (("reason", "robot or encoder not fresh; touch again"),)))
-                return
+                return False, "robot or encoder not fresh; touch again"
             p = (inp.robot.x, inp.robot.y, inp.robot.z)
             (cal.upstream if state is CellState.CALIBRATE_2 else cal.downstream)[n] = p
             (cal.e1 if state is CellState.CALIBRATE_2 else cal.e2).append(inp.encoder.count)
             events.append(Event("calib.touch", (("step", 2 if state is CellState.CALIBRATE_2 else 3), ("n", n),
                                                 ("robot", p), ("encoder", inp.encoder.count))))
-        elif arg == "next":
-            if state is CellState.CALIBRATE_1:
-                cal.e0 = inp.encoder.count
-            elif state is CellState.CALIBRATE_2 and len(cal.upstream) < 4:
-                missing = sorted(set(range(1, 5)) - set(cal.upstream))
-                events.append(Event("calib.refused", (("reason", f"touch markers {missing} first"),)))
-                return
-            elif state is CellState.CALIBRATE_3 and 1 not in cal.downstream:
-                events.append(Event("calib.refused", (("reason", "touch marker 1 at the downstream line first"),)))
-                return
-            cell.fire("next_step")
-            if state is CellState.CALIBRATE_3:
-                events.append(Event("calib.touches", (
-                    ("e0", cal.e0), ("e1", sum(cal.e1) / len(cal.e1)), ("e2", sum(cal.e2) / len(cal.e2)),
-                    ("upstream", tuple(cal.upstream[i] for i in range(1, 5))),
-                    ("downstream", tuple(cal.downstream[i] for i in sorted(cal.downstream))))))
-            else:
-                events.append(Event("calib.step", (("step", 2 if state is CellState.CALIBRATE_1 else 3),)))
-        else:
-            events.append(Event("calib.refused", (("reason", f"unknown calibration action {arg!r} in {state.value}"),)))
+            return True, f"marker {n} touched"
+        if arg != "next":
+            return False, f"unknown calibration action {arg!r} in {state.value}"
+        if state is CellState.CALIBRATE_1:
+            cal.e0 = inp.encoder.count
+        elif state is CellState.CALIBRATE_2 and len(cal.upstream) < 4:
+            missing = sorted(set(range(1, 5)) - set(cal.upstream))
+            return False, f"touch markers {missing} first"
+        elif state is CellState.CALIBRATE_3 and 1 not in cal.downstream:
+            return False, "touch marker 1 at the downstream line first"
+        cell.fire("next_step")
+        if state is CellState.CALIBRATE_3:
+            events.append(Event("calib.touches", (
+                ("e0", cal.e0), ("e1", sum(cal.e1) / len(cal.e1)), ("e2", sum(cal.e2) / len(cal.e2)),
+                ("upstream", tuple(cal.upstream[i] for i in range(1, 5))),
+                ("downstream", tuple(cal.downstream[i] for i in sorted(cal.downstream))))))
+            return True, "touches complete; the cell is idle"
+        step = 2 if state is CellState.CALIBRATE_1 else 3
+        events.append(Event("calib.step", (("step", step),)))
+        return True, f"calibration step {step}"
 
     # -- jog -----------------------------------------------------------------------------------
-    def _jog(self, cmd: Command, inp: InputImage, events: list[Event], robot: list[RobotCommand]) -> None:
+    def _jog(self, cmd: Command, inp: InputImage, now: int, events: list[Event],
+             robot: list[RobotCommand]) -> Verdict:
         if self.cell.current in (CellState.RUN, CellState.FAULT):
-            events.append(Event("jog.refused", (("reason", f"jog is not allowed in {self.cell.state}"),)))
-            return
+            return False, f"jog is not allowed in {self.cell.state}"
         cfg = self.cfg
         if cmd.kind is CommandKind.HOME:
-            self.seq += 1
             hx, hy, hz = cfg.robot.home
-            robot.append(RobotCommand(RobotOp.MOVE, self.seq, hx, hy, hz, 0.0, speed_pct=20.0))
-            return
+            return self._jog_move(cmd, RobotCommand(RobotOp.MOVE, self.seq + 1, hx, hy, hz, 0.0, speed_pct=20.0),
+                                  now, robot)
         jog = cmd.jog
         if jog is None or (jog.action is not JogAction.MOVE and jog.value not in JOG_VALUES.get(jog.action, ())):
-            events.append(Event("jog.refused", (("reason", f"unknown jog action {jog!r}"),)))
-        elif jog.action is JogAction.BELT:
+            return False, f"unknown jog action {jog!r}"
+        if jog.action is JogAction.BELT:
             speed = cfg.belt.speed_pct
             self.belt = {"forward": ConveyorOut(True, True, speed), "reverse": ConveyorOut(True, False, speed),
                          "stop": ConveyorOut()}[jog.value]
-        elif jog.action is JogAction.GRIPPER:
+            return True, f"belt {jog.value}"
+        if jog.action is JogAction.GRIPPER:
             self.jog_gripper = GripperOut(GripperMode.OPEN, cfg.tools.max_opening_mm, 0.0) if jog.value == "open" \
                 else GripperOut(GripperMode.CLOSE, 0.0, 10.0)
-        elif jog.action is JogAction.VALVE:
+            return True, f"gripper {jog.value}"
+        if jog.action is JogAction.VALVE:
             self.jog_valve = jog.value == "on"
-        elif jog.axis not in _JOG_AXES:
-            events.append(Event("jog.refused", (("reason", f"unknown jog axis {jog.axis!r}"),)))
-        elif not math.isfinite(jog.delta) or abs(jog.delta) > _MAX_JOG_MM:
-            events.append(Event("jog.refused", (("reason", f"jog step must be within ±{_MAX_JOG_MM:g}"),)))
-        elif inp.robot.health is not Health.OK:
-            events.append(Event("jog.refused", (("reason", "robot position unknown (not connected)"),)))
-        else:
-            target = [inp.robot.x, inp.robot.y, inp.robot.z, inp.robot.r]
-            target[_JOG_AXES[jog.axis]] += jog.delta
-            self.seq += 1
-            robot.append(RobotCommand(RobotOp.MOVE, self.seq, *target, speed_pct=10.0, straight=True))
+            return True, f"valve {jog.value}"
+        if jog.axis not in _JOG_AXES:
+            return False, f"unknown jog axis {jog.axis!r}"
+        if not math.isfinite(jog.delta) or abs(jog.delta) > _MAX_JOG_MM:
+            return False, f"jog step must be within ±{_MAX_JOG_MM:g}"
+        if inp.robot.health is not Health.OK:
+            return False, "robot position unknown (not connected)"
+        target = [inp.robot.x, inp.robot.y, inp.robot.z, inp.robot.r]
+        target[_JOG_AXES[jog.axis]] += jog.delta
+        return self._jog_move(cmd, RobotCommand(RobotOp.MOVE, self.seq + 1, *target, speed_pct=10.0, straight=True),
+                              now, robot)
+
+    def _jog_move(self, cmd: Command, move: RobotCommand, now: int, robot: list[RobotCommand]) -> Verdict:
+        self.seq = move.seq
+        robot.append(move)
+        self.pending_jogs.append(PendingJog(move.seq, cmd.seq, now + JOG_ANSWER_NS))
+        return None, ""
+
+    def _settle_jogs(self, inp: InputImage, now: int, events: list[Event]) -> None:
+        """Answer the jog moves the robot driver has sent (acked_seq) or will not run (refusals)."""
+        r = inp.robot
+        why_not = dict(r.refusals)
+        left = []
+        for p in self.pending_jogs:
+            why = why_not.get(p.robot_seq)
+            if why is not None:  # before acked_seq: a later move's ack says nothing about this one
+                self._answer(CommandKind.JOG, p.cmd_seq, False, f"robot refused the move: {why}", events)
+            elif r.acked_seq >= p.robot_seq:
+                self._answer(CommandKind.JOG, p.cmd_seq, True, "the robot took the move", events)
+            elif now > p.deadline_ns:
+                self._answer(CommandKind.JOG, p.cmd_seq, False, "the robot driver did not answer the move "
+                             f"within {JOG_ANSWER_NS / 1e9:g} s (robot {r.health.name.lower()})", events)
+            else:
+                left.append(p)
+        self.pending_jogs = left
 
     # -- outputs -------------------------------------------------------------------------------
     def _outputs(self, robot: tuple[RobotCommand, ...], events: tuple[Event, ...]) -> OutputImage:
