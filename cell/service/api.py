@@ -12,6 +12,9 @@ Commands that change the cell (start, stop, reset, jog, home, calibrate) are tur
 :class:`cell.core.image.Command` values and handed to ``handler.submit``; the cell feeds them to
 ``step`` through the input image, so they are recorded and replayed like any other input.
 
+Limits, each answered by an error reply that names it (the connection stays): a line of at
+most MAX_LINE bytes, MAX_DEPTH levels of nesting, MAX_NUMBER_CHARS per number literal.
+
 An optional TCP listener (127.0.0.1 only, for a local display) requires every request to
 carry ``"token"`` equal to the contents of a token file.
 """
@@ -22,9 +25,11 @@ import concurrent.futures
 import dataclasses
 import enum
 import hmac
+import itertools
 import json
 import math
 import os
+import re
 import secrets
 import socket
 import stat
@@ -44,6 +49,9 @@ if TYPE_CHECKING:  # the clients import this module: keep it light
 DEFAULT_SOCKET = "/run/cell/cell.sock"
 MAX_LINE = 64 * 1024  # bytes; a status request is ~60 bytes, nothing legitimate comes close
 MAX_CLIENTS = 32
+MAX_DEPTH = 8  # JSON nesting; a request is two deep (the request, its args)
+MAX_NUMBER_CHARS = 40  # an int or float literal; any float's repr takes at most 24
+MAX_ID_CHARS = 128
 _UNIX_PATH_MAX = 107  # sun_path is 108 bytes including the terminating NUL
 
 COMMANDS = ("status", "start", "stop", "reset", "jog", "calibrate", "recipes_reload",
@@ -111,6 +119,63 @@ class RequestError(Exception):
         self.req_id = req_id
 
 
+class RequestRejected(RequestError):
+    """A line refused before it is parsed into a request (too deep, a number too long);
+    ``name`` is the short name the log gets."""
+
+    def __init__(self, name: str, message: str):
+        super().__init__(None, message)
+        self.name = name
+
+
+# ---------------------------------------------------------------- decoding a line
+
+_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"')  # a JSON string (brackets in it do not nest)
+_NOT_BRACKET = re.compile(r"[^\[\]{}]+")
+_NESTING = {"[": 1, "{": 1, "]": -1, "}": -1}
+
+
+def _too_deep(text: str, limit: int) -> bool:
+    bare = _STRING.sub("", text)
+    if bare.count("[") + bare.count("{") <= limit:  # the common case, at C speed
+        return False
+    brackets = _NOT_BRACKET.sub("", bare)
+    return max(itertools.accumulate(map(_NESTING.__getitem__, brackets)), default=0) > limit
+
+
+def _number(convert: Callable[[str], Any]) -> Callable[[str], Any]:
+    def parse(literal: str) -> Any:
+        if len(literal) > MAX_NUMBER_CHARS:
+            raise RequestRejected("number_too_long", f"number too long: a literal of {len(literal)} "
+                                  f"characters (at most {MAX_NUMBER_CHARS}); send ids and values "
+                                  "as short numbers")
+        return convert(literal)
+    return parse
+
+
+_DECODER = json.JSONDecoder(parse_int=_number(int), parse_float=_number(float))
+
+
+def decode_line(line: bytes) -> Any:
+    """One request line → its JSON value, within the limits: at most MAX_DEPTH levels of
+    nesting and MAX_NUMBER_CHARS per number (json itself would recurse until RecursionError,
+    and int() refuses 4300+ digits with a ValueError).  Raises RequestError."""
+    try:
+        text = line.decode("utf-8")  # explicit: json would guess UTF-16/32
+    except UnicodeDecodeError:
+        raise RequestError(None, "request is not UTF-8 text; send one JSON object per line") from None
+    if _too_deep(text, MAX_DEPTH):
+        raise RequestRejected("too_deep", f"request nested too deeply (more than {MAX_DEPTH} levels of "
+                              "[ ] or { }); a request is one object with an args object")
+    try:
+        return _DECODER.decode(text)
+    except json.JSONDecodeError as e:
+        raise RequestError(None, f"malformed JSON (column {e.colno}: {e.msg}); send one JSON "
+                                 'object per line, e.g. {"id": 1, "cmd": "status"}') from None
+    except RecursionError:  # cannot happen within MAX_DEPTH; never let it reach the loop
+        raise RequestRejected("too_deep", "request nested too deeply") from None
+
+
 # ---------------------------------------------------------------- request validation
 
 def _bad(req_id: Any, message: str) -> RequestError:
@@ -135,6 +200,8 @@ def parse_request(obj: Any) -> Request:
     req_id = obj.get("id")
     if req_id is not None and (isinstance(req_id, bool) or not isinstance(req_id, (int, str))):
         raise _bad(None, '"id" must be an integer or a string')
+    if isinstance(req_id, str) and len(req_id) > MAX_ID_CHARS:
+        raise _bad(None, f'"id" is a string of {len(req_id)} characters; at most {MAX_ID_CHARS}')
     unknown = sorted(set(obj) - _TOP_KEYS)
     if unknown:
         raise _bad(req_id, f"unknown request field(s) {', '.join(unknown)}; "
@@ -582,12 +649,12 @@ class ApiServer:
 
     async def _serve_line(self, line: bytes, tcp: bool) -> dict[str, Any]:
         try:
-            obj = json.loads(line.decode("utf-8"))  # explicit: json would guess UTF-16/32
-        except UnicodeDecodeError:
-            return _error(None, "request is not UTF-8 text; send one JSON object per line")
-        except json.JSONDecodeError as e:
-            return _error(None, f"malformed JSON (column {e.colno}: {e.msg}); send one JSON "
-                                'object per line, e.g. {"id": 1, "cmd": "status"}')
+            obj = decode_line(line)
+        except RequestRejected as e:
+            self.log.warning("api.request_rejected", reason=e.name, bytes=len(line))
+            return _error(None, str(e))
+        except RequestError as e:
+            return _error(None, str(e))
         if tcp:
             token = obj.get("token") if isinstance(obj, dict) else None
             if not isinstance(token, str) or not hmac.compare_digest(token.encode(), self._token):

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 from typing import Callable, Iterator
@@ -12,6 +13,22 @@ from cell.service.api import ApiServer  # noqa: E402
 from ops_cell import OpsCell  # noqa: E402
 
 from ops_helpers import REPO, Raw, wait_until  # noqa: E402,F401
+
+
+@pytest.fixture
+def log_lines():
+    """The cell's log configured as `cell run` does (JSON lines), into a buffer."""
+    import io
+
+    import structlog
+
+    from cell.core.log import setup_logging
+
+    before = structlog.get_config()
+    buf = io.StringIO()
+    setup_logging("info", stream=buf, json=True)
+    yield lambda: [json.loads(line) for line in buf.getvalue().splitlines()]
+    structlog.configure(**before)
 
 
 @pytest.fixture

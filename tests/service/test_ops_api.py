@@ -434,22 +434,6 @@ def test_jog_command_raises_request_error():
 
 # ---------------------------------------------------------------- the log
 
-@pytest.fixture
-def log_lines():
-    """The cell's log configured as `cell run` does (JSON lines), into a buffer."""
-    import io
-
-    import structlog
-
-    from cell.core.log import setup_logging
-
-    before = structlog.get_config()
-    buf = io.StringIO()
-    setup_logging("info", stream=buf, json=True)
-    yield lambda: [json.loads(line) for line in buf.getvalue().splitlines()]
-    structlog.configure(**before)
-
-
 def test_api_errors_reach_the_log(log_lines, raw, cell):
     cell.handler.explode = True
     c = raw()
