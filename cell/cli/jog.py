@@ -1,8 +1,8 @@
 """`cell jog`: move the robot, belt, gripper and valve by hand from a terminal.
 
 Keys are read one at a time (cbreak mode: no echo, no line buffering, Ctrl-C still works),
-each becomes a jog request through the control API; the cell validates it (workspace,
-state) and its refusals are shown on the message line.  The position readout polls
+each becomes a jog request through the control API, answered once the controller (and, for
+a move, the robot driver) has taken or refused it; refusals are shown on the message line.  The position readout polls
 ``status``.  Jog is refused while the cell is running.
 """
 from __future__ import annotations
@@ -91,7 +91,8 @@ class JogTool:
     _last_screen: str = ""
 
     # -- status -------------------------------------------------------------------
-    def poll(self) -> None:
+    def poll(self, quiet: bool = False) -> None:
+        """Read the status; refusals new in it are shown unless ``quiet`` (already told)."""
         try:
             self.status = self.client.call("status")
         except ApiClientError as e:
@@ -105,14 +106,14 @@ class JogTool:
             self.valve = v  # adopt what the device reports when it changes
         last = self.status.get("last_refusal")  # {"seq": n, "reason": "..."} from step
         if isinstance(last, Mapping) and last.get("seq") != self._seen_refusal_seq:
-            if self._seen_refusal_seq is not None or self._first_poll_done:
+            if (self._seen_refusal_seq is not None or self._first_poll_done) and not quiet:
                 self.message = f"refused: {last.get('reason') or 'by the cell'}"
             self._seen_refusal_seq = last.get("seq")
         self._first_poll_done = True
         robot = _dev(self.status, "robot")
         refused = robot.get("refused")
         if isinstance(refused, int):
-            if self._seen_refused is not None and refused > self._seen_refused:
+            if self._seen_refused is not None and refused > self._seen_refused and not quiet:
                 why = robot.get("last_error") or "outside the workspace"
                 self.message = f"robot refused the move: {why}"
             self._seen_refused = refused
@@ -129,12 +130,13 @@ class JogTool:
         try:
             self.client.call("jog", **args)
         except CellRefused as e:
-            self.message = f"refused: {e}"
+            self.message = str(e) if "refused" in str(e) else f"refused: {e}"
+            self.poll(quiet=True)  # the status shows this refusal too: do not tell it twice
             return False
         except ApiClientError as e:
             self.message = str(e)
             return False
-        self.message = f"sent: {label}"
+        self.message = f"done: {label}"
         return True
 
     def key(self, k: str) -> bool:

@@ -1,7 +1,9 @@
 """Operator commands against the running cell: status, start/stop/reset, recipes, jog.
 
-``register(sub)`` adds them to the `cell` command's subparsers.  Exit codes: 0 done,
-1 refused by the cell, 2 usage, 3 no cell listening (as LSB `status` does).
+``register(sub)`` adds them to the `cell` command's subparsers.  start, stop, reset (and each
+jog and calibration key) return once the controller has accepted or refused the command: the
+API's reply waits for step's answer.  Exit codes: 0 done, 1 refused by the cell (the reason on
+stderr), 2 usage, 3 no cell listening (as LSB `status` does).
 """
 from __future__ import annotations
 
@@ -63,7 +65,8 @@ def _guard(fn: Callable[[argparse.Namespace, ApiClient], int]
             print(f"cell {args.ops_cmd}: {e}", file=sys.stderr)
             return EXIT_NOT_RUNNING
         except CellRefused as e:
-            print(f"cell {args.ops_cmd}: refused: {e}", file=sys.stderr)
+            msg = str(e)  # a command's refusal names itself ("reset refused: ...")
+            print(f"cell {args.ops_cmd}: {msg if 'refused' in msg else 'refused: ' + msg}", file=sys.stderr)
             return EXIT_REFUSED
         except ApiClientError as e:
             print(f"cell {args.ops_cmd}: {e}", file=sys.stderr)
@@ -297,20 +300,11 @@ def calibrate_guide(client: ApiClient, inp: Any = None, out: Any = None, *,
     st = client.call("status")
     state = str(st.get("state"))
     if state == "idle":
-        before = (st.get("last_refusal") or {}).get("seq")
-        client.call("calibrate", action="begin")
-        deadline = time.monotonic() + wait_s
-        while not state.startswith("calibrate_"):
-            st = client.call("status")
-            state = str(st.get("state"))
-            ref = st.get("last_refusal") or {}
-            if ref.get("seq") != before:
-                write(f"refused: {ref.get('reason')}")
-                return EXIT_REFUSED
-            if time.monotonic() > deadline:
-                write(f"the cell did not enter calibration within {wait_s:g} s (state {state})")
-                return EXIT_REFUSED
-            time.sleep(0.05)
+        try:
+            client.call("calibrate", action="begin")  # answered once the cell is in calibrate_1
+        except CellRefused as e:
+            write(f"refused: {e}")
+            return EXIT_REFUSED
     elif not state.startswith("calibrate_"):
         write(f"calibration starts from idle; the cell is {state}"
               + (" — `cell stop` first" if state == "run" else " — `cell reset` first"))
@@ -393,6 +387,8 @@ def calibrate_guide(client: ApiClient, inp: Any = None, out: Any = None, *,
                 client.call("calibrate", action=action)
         except CellRefused as e:
             write(f"refused: {e}")
+            state, cal, ref = look()
+            refusal_seq = ref.get("seq")  # this refusal is told: the status shows it too
             continue
         deadline = time.monotonic() + wait_s
         while True:

@@ -11,6 +11,9 @@ pool, so neither a slow handler nor a slow client can block the scan or other cl
 Commands that change the cell (start, stop, reset, jog, home, calibrate) are turned into
 :class:`cell.core.image.Command` values and handed to ``handler.submit``; the cell feeds them to
 ``step`` through the input image, so they are recorded and replayed like any other input.
+Their reply waits (in the loop, not a thread) for step's answer, an event naming the command's
+seq: ``ok`` with what it did, or an error saying why not.  A jog move is answered once the
+robot driver has sent it or refused it (``RobotIn.refusals``).
 
 Limits, each answered by an error reply that names it (the connection stays): a line of at
 most MAX_LINE bytes, MAX_DEPTH levels of nesting, MAX_NUMBER_CHARS per number literal.
@@ -24,6 +27,7 @@ import asyncio
 import concurrent.futures
 import dataclasses
 import enum
+import collections
 import hmac
 import itertools
 import json
@@ -49,6 +53,7 @@ if TYPE_CHECKING:  # the clients import this module: keep it light
 DEFAULT_SOCKET = "/run/cell/cell.sock"
 MAX_LINE = 64 * 1024  # bytes; a status request is ~60 bytes, nothing legitimate comes close
 MAX_CLIENTS = 32
+OUTCOME_TIMEOUT_S = 5.0  # how long a command's reply waits for step to accept or refuse it
 MAX_DEPTH = 8  # JSON nesting; a request is two deep (the request, its args)
 MAX_NUMBER_CHARS = 40  # an int or float literal; any float's repr takes at most 24
 MAX_ID_CHARS = 128
@@ -86,8 +91,13 @@ class CellHandler(Protocol):
         ...
 
     def submit(self, cmd: Command) -> dict[str, Any]:
-        """Queue a command for the next scan's input image (start/stop/reset/jog/home/calibrate)."""
+        """Queue a command for the next scan's input image (start/stop/reset/jog/home/calibrate);
+        returns at once with its ``seq``."""
         ...
+
+    # Optional: ``watch(seq, deliver) -> unwatch`` calls ``deliver(Answer)`` from any thread once
+    # step has accepted or refused command ``seq``; the API then replies with that answer
+    # (without it, a command's reply says "queued").
 
     def recipes_check(self) -> dict[str, Any]:
         """Validate the recipe files on disk without applying them."""
@@ -378,13 +388,27 @@ def read_token(token_file: Path | str) -> str:
     return token
 
 
+@dataclass(frozen=True)
+class Answer:
+    """Step's answer to one command: a ``command.accepted`` or ``<what>.refused`` event."""
+
+    seq: int
+    ok: bool
+    text: str  # what happened, or why not
+
+
+ANSWERED = ("start", "stop", "reset", "jog", "calibrate")  # their replies wait for step's Answer
+ANSWERS_KEPT = 256
+
+
 class ApiServer:
     """The control API listener; ``start()`` returns once it accepts connections."""
 
     def __init__(self, socket_path: Path | str, handler: CellHandler, *,
                  tcp_port: int | None = None, token_file: Path | str | None = None,
                  max_line: int = MAX_LINE, max_clients: int = MAX_CLIENTS,
-                 call_timeout: float = 10.0, jog_limits: JogLimits = JogLimits(),
+                 call_timeout: float = 10.0, outcome_timeout: float = OUTCOME_TIMEOUT_S,
+                 jog_limits: JogLimits = JogLimits(),
                  watch: Path | str | None = None, watch_interval: float = 2.0):
         if tcp_port is not None and token_file is None:
             raise ApiStartError("the TCP API listener needs a token file (api.token_file)")
@@ -395,6 +419,7 @@ class ApiServer:
         self.max_line = max_line
         self.max_clients = max_clients
         self.call_timeout = call_timeout
+        self.outcome_timeout = outcome_timeout
         self.jog_limits = jog_limits
         self._token = b""
         self._seq = 0
@@ -683,7 +708,44 @@ class ApiServer:
             self.log.exception("api.handler_failed", cmd=req.cmd, id=req.id)
             return _error(req.id, f"internal error in the cell while handling '{req.cmd}': "
                                   f"{type(e).__name__}: {e}; see `journalctl -u cell`")
-        return {"id": req.id, "ok": True, "result": {} if result is None else result}
+        result = {} if result is None else result
+        if req.cmd in ANSWERED and isinstance(result, dict) and isinstance(result.get("seq"), int):
+            return await self._answer(req, result)
+        return {"id": req.id, "ok": True, "result": result}
+
+    async def _answer(self, req: Request, result: dict[str, Any]) -> dict[str, Any]:
+        """The reply to a command once step has accepted or refused it (the handler's
+        ``watch``); a handler without one answers "queued"."""
+        watch = getattr(self.handler, "watch", None)
+        if watch is None:
+            return {"id": req.id, "ok": True, "result": result}
+        loop = asyncio.get_running_loop()
+        got: asyncio.Future[Answer] = loop.create_future()
+
+        def settle(answer: Answer) -> None:
+            if not got.done():
+                got.set_result(answer)
+
+        def deliver(answer: Answer) -> None:  # from the event-sink thread
+            try:
+                loop.call_soon_threadsafe(settle, answer)
+            except RuntimeError:
+                pass  # the API is stopping
+
+        seq = result["seq"]
+        unwatch = watch(seq, deliver)
+        try:
+            answer = await asyncio.wait_for(got, self.outcome_timeout)
+        except asyncio.TimeoutError:
+            return _error(req.id, f"'{req.cmd}' is queued (seq {seq}) but the cell did not accept or "
+                                  f"refuse it within {self.outcome_timeout:g} s; it may still act on it "
+                                  "— see `cell status`")
+        finally:
+            unwatch()
+        if not answer.ok:
+            return _error(req.id, f"{req.cmd} refused: {answer.text}")
+        return {"id": req.id, "ok": True,
+                "result": {**result, "message": f"{req.cmd}: {answer.text}"}}
 
 
 def _error(req_id: Any, message: str) -> dict[str, Any]:
@@ -713,17 +775,56 @@ class RuntimeHandler:
         self.last_refusal: Refusal | None = None
         self.calibration: dict[str, Any] | None = None  # progress of `cell calibrate guide`
         self._refusals = 0
+        self._answers: collections.OrderedDict[int, Answer] = collections.OrderedDict()
+        self._watchers: dict[int, list[Callable[[Answer], None]]] = {}
+        self._answers_lock = threading.Lock()
+        if self.on_event not in runtime.sink.handlers:  # step's answers and refusals come as events
+            runtime.sink.handlers.append(self.on_event)
 
     def on_event(self, ev: Any) -> None:
         """Event-sink handler: remembers the last ``*.refused`` event (a jog outside the
-        workspace, a touch out of order ...) so `cell jog` and `cell status` can show it."""
+        workspace, a touch out of order ...) so `cell jog` and `cell status` can show it, and
+        hands step's answer to a command (it names the command's seq) to whoever waits for it."""
         name = getattr(ev, "name", "")
         fields = ev.as_dict() if hasattr(ev, "as_dict") else {}
+        seq = fields.get("seq")
         if name.endswith(".refused"):
             self._refusals += 1
             self.last_refusal = Refusal(self._refusals, name.rsplit(".", 1)[0], str(fields.get("reason", "")))
+            if isinstance(seq, int):
+                self._settle(Answer(seq, False, self.last_refusal.reason))
+        elif name == "command.accepted" and isinstance(seq, int):
+            self._settle(Answer(seq, True, str(fields.get("detail", ""))))
         elif name.startswith("calib."):
             self._calib_event(name, fields)
+
+    def watch(self, seq: int, deliver: Callable[[Answer], None]) -> Callable[[], None]:
+        """Call ``deliver(answer)`` once step has answered command ``seq`` (at once if it has);
+        returns the function that stops waiting."""
+        with self._answers_lock:
+            answer = self._answers.get(seq)
+            if answer is None:
+                self._watchers.setdefault(seq, []).append(deliver)
+        if answer is not None:
+            deliver(answer)
+
+        def unwatch() -> None:
+            with self._answers_lock:
+                waiting = self._watchers.get(seq, [])
+                if deliver in waiting:
+                    waiting.remove(deliver)
+                if not waiting:
+                    self._watchers.pop(seq, None)
+        return unwatch
+
+    def _settle(self, answer: Answer) -> None:
+        with self._answers_lock:
+            self._answers[answer.seq] = answer  # kept a while: the answer may come before the watcher
+            while len(self._answers) > ANSWERS_KEPT:
+                self._answers.popitem(last=False)
+            waiting = self._watchers.pop(answer.seq, [])
+        for deliver in waiting:
+            deliver(answer)
 
     def _calib_event(self, name: str, f: Mapping[str, Any]) -> None:
         """Follow the operator's calibration steps for status["calibration"].
@@ -877,7 +978,6 @@ class Ops:
         if self._sighup and threading.current_thread() is threading.main_thread():
             self.server.install_sighup()
         self.runtime.add_slack_hook(self._slack)
-        self.runtime.sink.handlers.append(self.handler.on_event)  # refusals from step reach `cell jog`
         self._thread.start()
         return self
 

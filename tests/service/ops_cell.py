@@ -11,7 +11,7 @@ from typing import Any
 
 from cell.cli.run import _stage_recipes
 from cell.config.loader import Config, load_config
-from cell.core.image import Command, CommandKind, Health, InputImage, JogRequest, OutputImage, RobotOp
+from cell.core.image import Command, CommandKind, Health, InputImage, JogRequest, OutputImage, RobotOp, add_refusal
 from cell.engine.runtime import CellRuntime
 from cell.engine.wiring import build_controller
 from cell.io.robot_protocol import FAULT_REFUSED
@@ -32,9 +32,11 @@ class OpsPlant(RealTimePlant):
         self.workspace = workspace_from(cfg.robot)
         self.refused = 0
         self.last_error = ""
+        self.refusals: tuple[tuple[int, str], ...] = ()
         self.health: dict[str, Health] = {}  # device name → the health it reports instead of OK
         self.powered = True
         self.estop = False
+        self.swallow = False  # moves vanish: neither sent nor refused (a connection lost mid-request)
         self.stall = threading.Event()
         self.stalled = threading.Event()
         self.release = threading.Event()
@@ -45,7 +47,7 @@ class OpsPlant(RealTimePlant):
             self.release.wait(30)
         inp = super().read()
         inp = replace(inp, robot=replace(inp.robot, refused=self.refused, last_error=self.last_error,
-                                         powered=self.powered),
+                                         powered=self.powered, refusals=inp.robot.refusals + self.refusals),
                       safety=replace(inp.safety, estop=self.estop))
         return replace(inp, **{name: replace(getattr(inp, name), health=h) for name, h in self.health.items()})
 
@@ -57,10 +59,13 @@ class OpsPlant(RealTimePlant):
         # as cell.io.robot.RobotDriver does: a target outside the workspace never reaches the robot
         sent = []
         for c in out.robot:
+            if self.swallow and c.op is RobotOp.MOVE:
+                continue
             why = self.workspace.check(c.x, c.y, c.z, c.r) if c.op is RobotOp.MOVE else None
             if why:
                 self.refused += 1
                 self.last_error = f"{FAULT_REFUSED}: seq {c.seq} {c.op.value}: {why}"
+                self.refusals = add_refusal(self.refusals, c.seq, self.last_error)
             else:
                 sent.append(c)
         super().write(replace(out, robot=tuple(sent)))
@@ -99,6 +104,11 @@ class ProbedHandler(RuntimeHandler):
         return super().status()
 
 
+# a scan stalled by a loaded host must not fault the cell under a test of something else
+# (the watchdog has its own tests)
+WATCHDOG_MS = 5000.0
+
+
 def ops_config(folder: Path) -> Config:
     """cell.yaml with its recipes and statistics in ``folder`` (tests edit the recipes); 5 ms
     scans, to leave the shared cores to the API and the other tests."""
@@ -107,7 +117,7 @@ def ops_config(folder: Path) -> Config:
     shutil.copytree(cfg.paths.recipes, recipes)
     return dataclasses.replace(cfg, paths=dataclasses.replace(cfg.paths, recipes=recipes,
                                                               stats_db=folder / "stats.db"),
-                               timing=dataclasses.replace(cfg.timing, scan_period_ms=5.0))
+                               timing=dataclasses.replace(cfg.timing, scan_period_ms=5.0, watchdog_ms=WATCHDOG_MS))
 
 
 class OpsCell:
@@ -119,7 +129,6 @@ class OpsCell:
         self.runtime = RecordingRuntime(cfg, self.plant, build_controller(cfg, None, synthetic=True))
         self.handler = ProbedHandler(self.runtime, cfg, stats=stats_from_db(cfg.paths.stats_db),
                                      on_reload=lambda recipes: _stage_recipes(self.runtime, recipes))
-        self.runtime.sink.handlers.append(self.handler.on_event)
         self._scan = threading.Thread(target=self.runtime.run, kwargs={"install_signals": False}, daemon=True)
 
     def start(self) -> "OpsCell":

@@ -39,15 +39,24 @@ def test_status_shape(raw, cell):
     assert res["targets"] == cell.runtime.ctl.planner.target_count() > 0
 
 
-@pytest.mark.parametrize("cmd,kind", [("start", CommandKind.START), ("stop", CommandKind.STOP),
-                                      ("reset", CommandKind.RESET)])
-def test_state_commands_enter_as_commands(raw, cell, cmd, kind):
+@pytest.mark.parametrize("cmd,kind,message", [
+    ("start", CommandKind.START, "start: the cell is running"),
+    ("stop", CommandKind.STOP, "stop: the cell is not running (idle); nothing to stop"),
+])
+def test_state_commands_enter_as_commands(raw, cell, cmd, kind, message):
+    """The reply comes once step has taken the command, and says what it did."""
     r = raw().ask({"id": "a", "cmd": cmd, "args": {}})
     assert r == {"id": "a", "ok": True,
-                 "result": {"accepted": True, "seq": r["result"]["seq"],
-                            "message": f"{kind.value}: queued"}}
+                 "result": {"accepted": True, "seq": r["result"]["seq"], "message": message}}
     assert [c.kind for c in cell.commands] == [kind]
     assert cell.commands[0].seq == r["result"]["seq"] > 0
+
+
+def test_a_refused_command_is_an_error_reply(raw, cell):
+    r = raw().ask({"id": "a", "cmd": "reset", "args": {}})  # the cell is idle, not in fault
+    assert r == {"id": "a", "ok": False,
+                 "error": "reset refused: the cell is not in fault (idle); nothing to reset"}
+    assert [c.kind for c in cell.commands] == [CommandKind.RESET]
 
 
 def _move(axis: str, delta: float) -> JogRequest:
@@ -74,14 +83,27 @@ def test_jog_forms(raw, cell, args, kind, jog):
     assert [(c.kind, c.jog) for c in cell.commands] == [(kind, jog)]
 
 
+def test_calibrate_actions(raw, cell):
+    """Each action in the step that takes it is answered with what it did."""
+    c = raw()
+    steps = [({"action": "begin"}, "begin", "calibration step 1"),
+             ({"action": "capture"}, "capture", "photo 1 captured"),
+             ({"action": "next"}, "next", "calibration step 2"),
+             ({"action": "touch", "n": 3}, "touch:3", "marker 3 touched"),
+             ({"action": "abort"}, "abort", "calibration aborted; the cell is idle")]
+    for args, _arg, message in steps:
+        r = c.ask({"id": 3, "cmd": "calibrate", "args": args})
+        assert r["ok"] is True and r["result"]["message"] == f"calibrate: {message}", r
+    assert [(c.kind, c.arg) for c in cell.commands] == [(CommandKind.CALIBRATE, a) for _, a, _ in steps]
+
+
 @pytest.mark.parametrize("args,arg", [
-    ({"action": "begin"}, "begin"), ({"action": "next"}, "next"),
-    ({"action": "abort"}, "abort"), ({"action": "capture"}, "capture"),
+    ({"action": "next"}, "next"), ({"action": "abort"}, "abort"), ({"action": "capture"}, "capture"),
     ({"action": "touch", "n": 3}, "touch:3"),
 ])
-def test_calibrate_actions(raw, cell, args, arg):
+def test_calibrate_actions_out_of_order_are_refused(raw, cell, args, arg):
     r = raw().ask({"id": 3, "cmd": "calibrate", "args": args})
-    assert r["ok"] is True, r
+    assert r == {"id": 3, "ok": False, "error": "calibrate refused: not calibrating: send 'begin' first"}
     assert [(c.kind, c.arg) for c in cell.commands] == [(CommandKind.CALIBRATE, arg)]
 
 

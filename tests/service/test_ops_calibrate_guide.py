@@ -3,6 +3,7 @@ in process) through the three steps; the test plays the operator: it jogs the ro
 markers of a board whose true pose it knows, and types the keys."""
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -22,6 +23,7 @@ from cell.engine.runtime import CellRuntime
 from cell.engine.wiring import build_controller
 from cell.sim.plant_io import RealTimePlant
 
+from ops_cell import WATCHDOG_MS
 from ops_helpers import REPO, wait_until
 
 OFFSET = np.array([-150.0, -50.0, -950.0])  # true board pose at the upstream line (robot frame)
@@ -86,6 +88,7 @@ def run_belt(cl: ApiClient, seconds: float) -> None:
 @pytest.fixture
 def live_cell(short_tmp):
     cfg = load_config(REPO / "cell.yaml")
+    cfg = dataclasses.replace(cfg, timing=dataclasses.replace(cfg.timing, watchdog_ms=WATCHDOG_MS))
     rt = CellRuntime(cfg, RealTimePlant(cfg, robot_noise=False), build_controller(cfg, None, synthetic=True))
     old = signal.getsignal(signal.SIGHUP)
     ops = attach_ops(rt, cfg, socket_path=short_tmp / "c.sock", sighup=False, watch_recipes=False)

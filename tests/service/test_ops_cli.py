@@ -90,11 +90,36 @@ def test_status_summary_reads_fields_the_status_has(cell):
 
 
 def test_start_stop_reset(server, cell):
-    for verb in ("start", "stop", "reset"):
-        r = run(verb, "--socket", str(server.socket_path))
-        assert r.returncode == 0 and f"{verb}: queued" in r.stdout, r.stderr
-    assert [c.kind for c in cell.commands] == [CommandKind.START, CommandKind.STOP,
-                                               CommandKind.RESET]
+    """Each returns once the controller has answered: 0 with what it did, 1 with why not."""
+    sock = ("--socket", str(server.socket_path))
+
+    def ok(verb: str, said: str) -> None:
+        r = run(verb, *sock)
+        assert r.returncode == 0 and r.stdout == f"{verb}: {said}\n", (r.stdout, r.stderr)
+
+    def refused(verb: str, why: str) -> None:
+        r = run(verb, *sock)
+        assert r.returncode == 1 and r.stdout == "", r.stdout
+        assert r.stderr == f"cell {verb}: {verb} refused: {why}\n", r.stderr
+
+    ok("start", "the cell is running")
+    assert cell.state() == "run"
+    refused("reset", "the cell is not in fault (run); nothing to reset")
+    ok("stop", "the cell is idle")
+    assert cell.state() == "idle"
+    ok("stop", "the cell is not running (idle); nothing to stop")
+    cell.plant.health["encoder"] = Health.OFFLINE
+    refused("start", "encoder is offline; the cell is in fault now")
+    assert cell.state() == "fault"
+    refused("start", "the cell is in fault (device_lost: encoder is offline); clear the cause, "
+                     "then `cell reset`")
+    refused("reset", "the fault's cause is still present (device_lost: encoder is offline)")
+    del cell.plant.health["encoder"]
+    ok("reset", "fault cleared: the cell is idle")
+    assert cell.state() == "idle"
+    K = CommandKind
+    assert [c.kind for c in cell.commands] == [K.START, K.RESET, K.STOP, K.STOP, K.START, K.START,
+                                               K.RESET, K.RESET]
 
 
 def test_recipes_check_and_reload(server, cell):

@@ -126,7 +126,8 @@ def test_attach_ops_on_runtime(short_tmp, monkeypatch):
         wait_until(lambda: dg.snapshot().count("WATCHDOG=1") >= 2, what="watchdog pings")
         assert dg.snapshot()[0] == "READY=1\nSTATUS=idle"
         with ApiClient(short_tmp / "c.sock", timeout=20) as cl:
-            cl.call("calibrate", action="touch", n=1)  # out of order: step refuses it
+            with pytest.raises(CellRefused, match="calibrate refused: not calibrating"):
+                cl.call("calibrate", action="touch", n=1)  # out of order: step refuses it
             wait_until(lambda: "not calibrating" in
                        (cl.call("status")["last_refusal"] or {}).get("reason", ""),
                        what="the refusal from step in the status")

@@ -35,7 +35,8 @@ def test_commands_and_recipes(rig):
     with ApiClient(srv.socket_path, timeout=20) as cl:
         assert cl.call("status")["devices"]["robot"]["z"] == -790.0
         assert cl.call("start")["seq"] == 1
-        cl.call("calibrate", action="touch", n=2)
+        with pytest.raises(CellRefused, match="not calibrating"):
+            cl.call("calibrate", action="touch", n=2)
         assert [(c.kind, c.arg) for c in cell.commands] == [(CommandKind.START, ""),
                                                             (CommandKind.CALIBRATE, "touch:2")]
         wait_until(lambda: cell.state() == "run", what="run")
@@ -76,7 +77,8 @@ def test_jogs_reach_the_scan_and_the_workspace_is_the_robots(rig):
         for delta, x in ((50, 50.0), (100, 150.0), (100, 250.0), (100, 350.0), (100, 450.0)):
             cl.call("jog", axis="x", delta=delta)
             wait_until(lambda: cl.call("status")["devices"]["robot"]["x"] == x, what=f"x = {x}")
-        cl.call("jog", axis="x", delta=100)  # 550 mm: beyond the robot's frame rule
+        with pytest.raises(CellRefused, match="robot refused the move: .*frame rule"):
+            cl.call("jog", axis="x", delta=100)  # 550 mm: beyond the robot's frame rule
         wait_until(lambda: cl.call("status")["devices"]["robot"]["refused"] == 1, what="the refusal")
         robot = cl.call("status")["devices"]["robot"]
         assert robot["x"] == 450.0 and "frame rule" in robot["last_error"]
