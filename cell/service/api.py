@@ -16,7 +16,11 @@ seq: ``ok`` with what it did, or an error saying why not.  A jog move is answere
 robot driver has sent it or refused it (``RobotIn.refusals``).
 
 Limits, each answered by an error reply that names it (the connection stays): a line of at
-most MAX_LINE bytes, MAX_DEPTH levels of nesting, MAX_NUMBER_CHARS per number literal.
+most MAX_LINE bytes, MAX_DEPTH levels of nesting, MAX_NUMBER_CHARS per number literal.  A
+connection with no request for IDLE_TIMEOUT_S is closed, saying why.  Beyond MAX_CLIENTS, the
+connection idle longest (EVICT_IDLE_S or more) makes room for a new one; failing that, one of
+RESERVED_CLIENTS slots takes a local process that holds no other connection (the operator's
+`cell stop`), with a short idle timeout so nobody can sit on it.
 
 An optional TCP listener (127.0.0.1 only, for a local display) requires every request to
 carry ``"token"`` equal to the contents of a token file.
@@ -37,6 +41,7 @@ import re
 import secrets
 import socket
 import stat
+import struct
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,6 +58,10 @@ if TYPE_CHECKING:  # the clients import this module: keep it light
 DEFAULT_SOCKET = "/run/cell/cell.sock"
 MAX_LINE = 64 * 1024  # bytes; a status request is ~60 bytes, nothing legitimate comes close
 MAX_CLIENTS = 32
+RESERVED_CLIENTS = 2  # beyond MAX_CLIENTS, for a `cell stop` / `cell status` when the rest are busy
+IDLE_TIMEOUT_S = 60.0  # a connection with no request for this long is closed
+RESERVED_IDLE_S = 2.0  # ... in a reserved slot: the operator's commands ask at once
+EVICT_IDLE_S = 5.0  # when all slots are taken, a connection idle this long makes room
 OUTCOME_TIMEOUT_S = 5.0  # how long a command's reply waits for step to accept or refuse it
 MAX_DEPTH = 8  # JSON nesting; a request is two deep (the request, its args)
 MAX_NUMBER_CHARS = 40  # an int or float literal; any float's repr takes at most 24
@@ -401,12 +410,39 @@ ANSWERED = ("start", "stop", "reset", "jog", "calibrate")  # their replies wait 
 ANSWERS_KEPT = 256
 
 
+@dataclass(eq=False)
+class _Conn:
+    """One API connection, as the slot keeper sees it."""
+
+    task: asyncio.Task[None]
+    tcp: bool
+    pid: int | None  # the peer process (SO_PEERCRED); None over TCP
+    reserved: bool = False
+    last_request: float = 0.0  # loop time the latest request ended (or the connection began)
+    busy: bool = False  # a request is being served
+    farewell: str = ""  # why the server closes it: its last reply
+
+
+def _peer_pid(writer: asyncio.StreamWriter) -> int | None:
+    sock = writer.get_extra_info("socket")
+    opt = getattr(socket, "SO_PEERCRED", None)
+    if sock is None or opt is None:
+        return None
+    try:
+        pid, _uid, _gid = struct.unpack("3i", sock.getsockopt(socket.SOL_SOCKET, opt, struct.calcsize("3i")))
+    except (OSError, struct.error):
+        return None
+    return pid
+
+
 class ApiServer:
     """The control API listener; ``start()`` returns once it accepts connections."""
 
     def __init__(self, socket_path: Path | str, handler: CellHandler, *,
                  tcp_port: int | None = None, token_file: Path | str | None = None,
                  max_line: int = MAX_LINE, max_clients: int = MAX_CLIENTS,
+                 reserved: int = RESERVED_CLIENTS, idle_timeout: float = IDLE_TIMEOUT_S,
+                 reserved_idle: float = RESERVED_IDLE_S, evict_idle: float = EVICT_IDLE_S,
                  call_timeout: float = 10.0, outcome_timeout: float = OUTCOME_TIMEOUT_S,
                  jog_limits: JogLimits = JogLimits(),
                  watch: Path | str | None = None, watch_interval: float = 2.0):
@@ -418,12 +454,16 @@ class ApiServer:
         self.token_file = Path(token_file) if token_file is not None else None
         self.max_line = max_line
         self.max_clients = max_clients
+        self.reserved = reserved
+        self.idle_timeout = idle_timeout
+        self.reserved_idle = reserved_idle
+        self.evict_idle = evict_idle
         self.call_timeout = call_timeout
         self.outcome_timeout = outcome_timeout
         self.jog_limits = jog_limits
         self._token = b""
         self._seq = 0
-        self._clients: set[asyncio.Task[None]] = set()
+        self._clients: dict[asyncio.Task[None], _Conn] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._stop_event: asyncio.Event | None = None
@@ -610,23 +650,65 @@ class ApiServer:
             else:
                 pending = sig
 
+    # -- connections: slots, idle timeouts -----------------------------------------------------
+    def _admit(self, conn: _Conn, now: float) -> str | None:
+        """Find ``conn`` a slot; returns why not.  All ordinary slots taken: the connection
+        idle longest makes room if it has been idle ``evict_idle``; else a reserved slot, for
+        a local process that holds no other connection (an operator's `cell stop`), so idle
+        or busy clients cannot lock the operator out."""
+        live = [c for c in self._clients.values() if not c.farewell]
+        ordinary = [c for c in live if not c.reserved]
+        if len(ordinary) < self.max_clients:
+            return None
+        victim = max((c for c in ordinary if not c.busy), key=lambda c: now - c.last_request, default=None)
+        if victim is not None and now - victim.last_request >= self.evict_idle:
+            self._close(victim, f"closed to make room: the API is full and this connection was idle "
+                                f"for {now - victim.last_request:.0f} s; reconnect when needed")
+            self.log.info("api.evicted", pid=victim.pid, idle_s=round(now - victim.last_request, 1))
+            return None
+        in_reserve = len(live) - len(ordinary)
+        if not conn.tcp and in_reserve < self.reserved and conn.pid not in {c.pid for c in ordinary}:
+            conn.reserved = True
+            return None
+        return (f"too many API clients ({self.max_clients}, all busy); close an idle `cell jog` "
+                "or display")
+
+    def _close(self, conn: _Conn, why: str) -> None:
+        """Close another task's connection; it says ``why`` as its last reply."""
+        conn.farewell = why  # its slot counts as free from now on
+        conn.task.cancel()
+
+    async def _read(self, reader: asyncio.StreamReader, conn: _Conn) -> bytes | None:
+        """The next chunk; None once the connection has been idle too long."""
+        limit = self.reserved_idle if conn.reserved else self.idle_timeout
+        left = limit - (asyncio.get_running_loop().time() - conn.last_request)
+        try:
+            return await asyncio.wait_for(reader.read(65536), max(left, 0.0))
+        except asyncio.TimeoutError:
+            conn.farewell = f"closed: no request for {limit:g} s (idle timeout); reconnect when needed"
+            self.log.info("api.idle_closed", pid=conn.pid, idle_s=limit, reserved=conn.reserved)
+            return None
+
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
                       tcp: bool) -> None:
         task = asyncio.current_task()
         assert task is not None
-        if len(self._clients) >= self.max_clients:
-            await self._send(writer, _error(None, f"too many API clients ({self.max_clients}); "
-                                                  "close an idle `cell jog` or display"))
+        now = asyncio.get_running_loop().time()
+        conn = _Conn(task, tcp, None if tcp else _peer_pid(writer), last_request=now)
+        refusal = self._admit(conn, now)
+        if refusal is not None:
+            self.log.warning("api.refused_connection", pid=conn.pid, clients=len(self._clients))
+            await self._send(writer, _error(None, refusal))
             writer.close()
             return
-        self._clients.add(task)
+        self._clients[task] = conn
         buf = bytearray()
         discarding = False  # inside an oversize line: drop bytes up to its newline
         try:
             while True:
-                chunk = await reader.read(65536)
+                chunk = await self._read(reader, conn)
                 if not chunk:
-                    break  # EOF; an unterminated last line is dropped
+                    break  # EOF or idle; an unterminated last line is dropped
                 buf += chunk
                 while True:
                     nl = buf.find(b"\n")
@@ -647,13 +729,25 @@ class ApiServer:
                         continue
                     if not line.strip():
                         continue
-                    await self._send(writer, await self._serve_line(line, tcp))
+                    conn.busy = True
+                    try:
+                        await self._send(writer, await self._serve_line(line, tcp, conn))
+                    finally:
+                        conn.busy = False
+                        conn.last_request = asyncio.get_running_loop().time()
         except (ConnectionError, OSError):
             pass  # the client went away; nothing to clean up but the transport
         except asyncio.CancelledError:
-            pass  # server stopping; finishing normally keeps asyncio from logging it
+            pass  # server stopping, or the slot given to another; finishing normally keeps asyncio quiet
+        except Exception:  # a bug here must cost one connection, not the API
+            self.log.exception("api.connection_failed", pid=conn.pid)
         finally:
-            self._clients.discard(task)
+            self._clients.pop(task, None)
+            if conn.farewell and not writer.is_closing():
+                try:
+                    writer.write(json.dumps(_error(None, conn.farewell)).encode() + b"\n")
+                except Exception:  # noqa: BLE001 - best effort: the peer may be gone
+                    pass
             writer.close()
 
     def _oversize(self) -> dict[str, Any]:
@@ -672,11 +766,12 @@ class ApiServer:
         writer.write(data + b"\n")
         await writer.drain()
 
-    async def _serve_line(self, line: bytes, tcp: bool) -> dict[str, Any]:
+    async def _serve_line(self, line: bytes, tcp: bool, conn: _Conn | None = None) -> dict[str, Any]:
         try:
             obj = decode_line(line)
         except RequestRejected as e:
-            self.log.warning("api.request_rejected", reason=e.name, bytes=len(line))
+            self.log.warning("api.request_rejected", reason=e.name, bytes=len(line),
+                             pid=conn.pid if conn is not None else None)
             return _error(None, str(e))
         except RequestError as e:
             return _error(None, str(e))

@@ -4,6 +4,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import select
 import socket
 from pathlib import Path
 from typing import Any
@@ -96,17 +97,54 @@ class ApiClient:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _closed_by_server(self) -> bool:
+        """The server has closed this connection (idle timeout, its slot given away) and said
+        so, or just closed it.  Asked before sending, so a request is never lost to it."""
+        assert self._sock is not None
+        try:
+            readable, _, _ = select.select([self._sock], [], [], 0)
+            if not readable:
+                return False
+            data = self._sock.recv(65536, socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return False
+        except OSError:
+            return True
+        if not data:
+            return True
+        self._buf += data  # a farewell (an id-less error) before the close, or a stray reply
+        for line in bytes(self._buf).split(b"\n")[:-1]:
+            try:
+                if json.loads(line).get("id") is None:
+                    return True
+            except (ValueError, AttributeError):
+                continue
+        return False
+
     def request(self, cmd: str, args: dict[str, Any] | None = None) -> dict[str, Any]:
         """Send one request and return the whole reply (``ok``, ``result`` or ``error``)."""
         self.connect()
         assert self._sock is not None
+        if self._closed_by_server():
+            self.close()
+            self.connect()
+            assert self._sock is not None
         req_id = self._next_id
         self._next_id += 1
         msg: dict[str, Any] = {"id": req_id, "cmd": cmd, "args": args or {}}
         if self.token is not None:
             msg["token"] = self.token
         try:
-            self._sock.sendall(json.dumps(msg).encode() + b"\n")
+            try:
+                self._sock.sendall(json.dumps(msg).encode() + b"\n")
+            except OSError:
+                # the server may have refused the connection with a reason (too many clients)
+                # and closed it before the request went out: that reason is the answer
+                reply = self._pending_reply()
+                if reply is None:
+                    raise
+                self.close()
+                return reply
             while True:
                 reply = json.loads(self._readline())
                 # an id-less reply is the server refusing the line itself (oversize, ...)
@@ -129,6 +167,16 @@ class ApiClient:
             raise CellRefused(str(reply.get("error") or "the cell refused the request"))
         result = reply.get("result")
         return result if isinstance(result, dict) else {"value": result}
+
+    def _pending_reply(self) -> dict[str, Any] | None:
+        assert self._sock is not None
+        try:
+            self._sock.settimeout(0.5)
+            line = self._readline()
+            reply = json.loads(line)
+        except (OSError, ValueError):
+            return None
+        return reply if isinstance(reply, dict) and reply.get("ok") is False else None
 
     def _readline(self) -> bytes:
         assert self._sock is not None

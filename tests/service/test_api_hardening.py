@@ -61,6 +61,87 @@ def test_id_string_length_is_bounded(raw):
     assert r == {"id": None, "ok": False, "error": '"id" is a string of 129 characters; at most 128'}
 
 
+# ---------------------------------------------------------------- idle connections and slots
+
+def test_idle_connection_is_closed_and_the_client_reconnects(short_tmp, cell):
+    with ApiServer(short_tmp / "c.sock", cell.handler, idle_timeout=0.3) as srv:
+        c = Raw(srv.socket_path)
+        assert c.ask({"id": 1, "cmd": "status"})["ok"]
+        r = c.line()  # nothing more sent: the server says why it closes
+        assert r["ok"] is False and "idle timeout" in r["error"]
+        with pytest.raises(EOFError):
+            c.line()
+        c.close()
+        with ApiClient(srv.socket_path, timeout=20) as cl:
+            assert cl.call("status")["state"] == "idle"
+            wait_until(lambda: not srv._clients, what="the idle close")
+            assert cl.call("status")["state"] == "idle"  # a fresh connection, the request not lost
+
+
+def test_a_partial_line_does_not_keep_a_connection(short_tmp, cell):
+    with ApiServer(short_tmp / "c.sock", cell.handler, idle_timeout=0.3) as srv:
+        c = Raw(srv.socket_path)
+        c.send(b'{"id": 1, "cmd": "sta')
+        assert "idle timeout" in c.line()["error"]
+        c.close()
+
+
+def test_operator_gets_past_32_idle_connections(short_tmp, cell):
+    # evict_idle out of reach: the reserved slot, not an idle client making room, lets them in
+    with ApiServer(short_tmp / "c.sock", cell.handler, evict_idle=600) as server:
+        operator_past_idle_clients(server, cell)
+
+
+def operator_past_idle_clients(server: ApiServer, cell) -> None:  # noqa: ANN001
+    idle = [Raw(server.socket_path) for _ in range(32)]
+    try:
+        for c in idle:
+            assert c.ask({"id": 1, "cmd": "status"})["ok"]
+        r = cli("stop", "--socket", str(server.socket_path))
+        assert r.returncode == 0 and r.stdout == "stop: the cell is not running (idle); nothing to stop\n", r
+        r = cli("status", "--socket", str(server.socket_path))
+        assert r.returncode == 0 and r.stdout.startswith("state: idle"), r.stderr
+        # the reserve is not for a process that already holds connections
+        extra = Raw(server.socket_path)
+        assert "too many API clients" in extra.line()["error"]
+        extra.close()
+    finally:
+        for c in idle:
+            c.close()
+    assert [c.kind for c in cell.commands] == [CommandKind.STOP]
+
+
+def test_a_reserved_slot_is_not_kept_by_an_idle_client(short_tmp, cell):
+    with ApiServer(short_tmp / "c.sock", cell.handler, max_clients=1, reserved=1,
+                   reserved_idle=0.3, evict_idle=600) as srv:
+        a = Raw(srv.socket_path)
+        assert a.ask({"id": 1, "cmd": "status"})["ok"]
+        # another process takes the reserved slot and sits on it, asking nothing
+        script = ("import socket, sys\n"
+                  "s = socket.socket(socket.AF_UNIX); s.connect(sys.argv[1])\n"
+                  "print(s.makefile().readline().strip(), flush=True)\n")
+        p = subprocess.run([sys.executable, "-c", script, str(srv.socket_path)], capture_output=True,
+                           text=True, timeout=60)
+        assert "idle timeout" in json.loads(p.stdout)["error"]  # closed: it asked nothing
+        r = cli("status", "--socket", str(srv.socket_path))
+        assert r.returncode == 0, r.stderr
+        a.close()
+
+
+def test_idle_connections_make_room(short_tmp, cell):
+    with ApiServer(short_tmp / "c.sock", cell.handler, max_clients=2, reserved=0, evict_idle=0) as srv:
+        a, b = Raw(srv.socket_path), Raw(srv.socket_path)
+        assert a.ask({"id": 1, "cmd": "status"})["ok"] and b.ask({"id": 1, "cmd": "status"})["ok"]
+        c = Raw(srv.socket_path)
+        assert c.ask({"id": 1, "cmd": "status"})["ok"]  # a, idle longest, made room
+        assert "closed to make room" in a.line()["error"]
+        with pytest.raises(EOFError):
+            a.line()
+        assert b.ask({"id": 2, "cmd": "status"})["ok"]
+        for x in (a, b, c):
+            x.close()
+
+
 # ---------------------------------------------------------------- commands answered by step
 
 def test_jogs_answer_what_the_controller_and_driver_did(server, cell):

@@ -313,7 +313,7 @@ def test_many_clients_at_once(server, cell):
 
 
 def test_too_many_clients(short_tmp, cell):
-    with ApiServer(short_tmp / "c.sock", cell.handler, max_clients=2) as srv:
+    with ApiServer(short_tmp / "c.sock", cell.handler, max_clients=2, reserved=0) as srv:
         a, b = Raw(srv.socket_path), Raw(srv.socket_path)
         assert a.ask({"id": 1, "cmd": "status"})["ok"] and b.ask({"id": 1, "cmd": "status"})["ok"]
         c = Raw(srv.socket_path)
