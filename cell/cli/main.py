@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import select
 import sys
 from typing import Sequence
 
@@ -50,9 +52,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+EXIT_READER_GONE = 128 + 13  # as a process that SIGPIPE ended (`cell status | head -1`)
+
+
+def _stdout_gone() -> bool:
+    """Nobody reads our stdout any more (the write end of a pipe whose reader closed)."""
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & select.POLLERR for _fd, ev in poll.poll(0))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        try:
+            rc = _run(argv)
+        finally:  # also after --help or a usage error (SystemExit)
+            sys.stdout.flush()  # a reader that left shows here, not as a traceback at exit
+        return rc
+    except BrokenPipeError:
+        if not _stdout_gone():
+            raise  # some other pipe (a child process, a socket): a real error
+        # the rest of the output has nowhere to go: stop quietly, and keep the interpreter's
+        # own flush at exit from failing again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_READER_GONE
+
+
+def _run(argv: Sequence[str] | None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except ConfigError as exc:

@@ -227,3 +227,29 @@ def test_cli_start_while_faulted_and_refused_reset_exit_1(server, cell):
                         "pressed); clear the cause, then `cell reset`\n")
     r = cli("reset", "--socket", str(server.socket_path))
     assert r.returncode == 1 and "reset refused: the fault's cause is still present (estop" in r.stderr
+
+
+@pytest.mark.parametrize("args", [("status",), ("status", "--json"), ("--help",)])
+def test_cli_output_into_a_closed_pipe_is_quiet(server, args):
+    read, write = os.pipe()
+    os.close(read)  # the reader is gone before the first line: every write fails
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    try:
+        p = subprocess.run([sys.executable, "-m", "cell.cli.main", *args, "--socket", str(server.socket_path)]
+                           if args != ("--help",) else [sys.executable, "-m", "cell.cli.main", *args],
+                           stdout=write, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO, timeout=60)
+    finally:
+        os.close(write)
+    assert p.stderr == "", p.stderr
+    # argparse's help swallows the write error itself (and exits 0)
+    assert p.returncode == (0 if args == ("--help",) else 141)
+
+
+def test_cli_status_into_head(server):
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    p = subprocess.run(["bash", "-c", f'"$0" -m cell.cli.main status --socket "$1" | head -1; '
+                                      'echo "status=${PIPESTATUS[0]}" >&2',
+                        sys.executable, str(server.socket_path)],
+                       capture_output=True, text=True, env=env, cwd=REPO, timeout=60)
+    assert p.stdout.startswith("state: idle") and p.stdout.count("\n") == 1
+    assert p.stderr in ("status=0\n", "status=141\n"), p.stderr  # 0 if it wrote all before head left
