@@ -11,6 +11,16 @@ pool, so neither a slow handler nor a slow client can block the scan or other cl
 Commands that change the cell (start, stop, reset, jog, home, calibrate) are turned into
 :class:`cell.core.image.Command` values and handed to ``handler.submit``; the cell feeds them to
 ``step`` through the input image, so they are recorded and replayed like any other input.
+Their reply waits (in the loop, not a thread) for step's answer, an event naming the command's
+seq: ``ok`` with what it did, or an error saying why not.  A jog move is answered once the
+robot driver has sent it or refused it (``RobotIn.refusals``).
+
+Limits, each answered by an error reply that names it (the connection stays): a line of at
+most MAX_LINE bytes, MAX_DEPTH levels of nesting, MAX_NUMBER_CHARS per number literal.  A
+connection with no request for IDLE_TIMEOUT_S is closed, saying why.  Beyond MAX_CLIENTS, the
+connection idle longest (EVICT_IDLE_S or more) makes room for a new one; failing that, one of
+RESERVED_CLIENTS slots takes a local process that holds no other connection (the operator's
+`cell stop`), with a short idle timeout so nobody can sit on it.
 
 An optional TCP listener (127.0.0.1 only, for a local display) requires every request to
 carry ``"token"`` equal to the contents of a token file.
@@ -21,13 +31,17 @@ import asyncio
 import concurrent.futures
 import dataclasses
 import enum
+import collections
 import hmac
+import itertools
 import json
 import math
 import os
+import re
 import secrets
 import socket
 import stat
+import struct
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +58,14 @@ if TYPE_CHECKING:  # the clients import this module: keep it light
 DEFAULT_SOCKET = "/run/cell/cell.sock"
 MAX_LINE = 64 * 1024  # bytes; a status request is ~60 bytes, nothing legitimate comes close
 MAX_CLIENTS = 32
+RESERVED_CLIENTS = 2  # beyond MAX_CLIENTS, for a `cell stop` / `cell status` when the rest are busy
+IDLE_TIMEOUT_S = 60.0  # a connection with no request for this long is closed
+RESERVED_IDLE_S = 2.0  # ... in a reserved slot: the operator's commands ask at once
+EVICT_IDLE_S = 5.0  # when all slots are taken, a connection idle this long makes room
+OUTCOME_TIMEOUT_S = 5.0  # how long a command's reply waits for step to accept or refuse it
+MAX_DEPTH = 8  # JSON nesting; a request is two deep (the request, its args)
+MAX_NUMBER_CHARS = 40  # an int or float literal; any float's repr takes at most 24
+MAX_ID_CHARS = 128
 _UNIX_PATH_MAX = 107  # sun_path is 108 bytes including the terminating NUL
 
 COMMANDS = ("status", "start", "stop", "reset", "jog", "calibrate", "recipes_reload",
@@ -78,8 +100,13 @@ class CellHandler(Protocol):
         ...
 
     def submit(self, cmd: Command) -> dict[str, Any]:
-        """Queue a command for the next scan's input image (start/stop/reset/jog/home/calibrate)."""
+        """Queue a command for the next scan's input image (start/stop/reset/jog/home/calibrate);
+        returns at once with its ``seq``."""
         ...
+
+    # Optional: ``watch(seq, deliver) -> unwatch`` calls ``deliver(Answer)`` from any thread once
+    # step has accepted or refused command ``seq``; the API then replies with that answer
+    # (without it, a command's reply says "queued").
 
     def recipes_check(self) -> dict[str, Any]:
         """Validate the recipe files on disk without applying them."""
@@ -111,6 +138,63 @@ class RequestError(Exception):
         self.req_id = req_id
 
 
+class RequestRejected(RequestError):
+    """A line refused before it is parsed into a request (too deep, a number too long);
+    ``name`` is the short name the log gets."""
+
+    def __init__(self, name: str, message: str):
+        super().__init__(None, message)
+        self.name = name
+
+
+# ---------------------------------------------------------------- decoding a line
+
+_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"')  # a JSON string (brackets in it do not nest)
+_NOT_BRACKET = re.compile(r"[^\[\]{}]+")
+_NESTING = {"[": 1, "{": 1, "]": -1, "}": -1}
+
+
+def _too_deep(text: str, limit: int) -> bool:
+    bare = _STRING.sub("", text)
+    if bare.count("[") + bare.count("{") <= limit:  # the common case, at C speed
+        return False
+    brackets = _NOT_BRACKET.sub("", bare)
+    return max(itertools.accumulate(map(_NESTING.__getitem__, brackets)), default=0) > limit
+
+
+def _number(convert: Callable[[str], Any]) -> Callable[[str], Any]:
+    def parse(literal: str) -> Any:
+        if len(literal) > MAX_NUMBER_CHARS:
+            raise RequestRejected("number_too_long", f"number too long: a literal of {len(literal)} "
+                                  f"characters (at most {MAX_NUMBER_CHARS}); send ids and values "
+                                  "as short numbers")
+        return convert(literal)
+    return parse
+
+
+_DECODER = json.JSONDecoder(parse_int=_number(int), parse_float=_number(float))
+
+
+def decode_line(line: bytes) -> Any:
+    """One request line → its JSON value, within the limits: at most MAX_DEPTH levels of
+    nesting and MAX_NUMBER_CHARS per number (json itself would recurse until RecursionError,
+    and int() refuses 4300+ digits with a ValueError).  Raises RequestError."""
+    try:
+        text = line.decode("utf-8")  # explicit: json would guess UTF-16/32
+    except UnicodeDecodeError:
+        raise RequestError(None, "request is not UTF-8 text; send one JSON object per line") from None
+    if _too_deep(text, MAX_DEPTH):
+        raise RequestRejected("too_deep", f"request nested too deeply (more than {MAX_DEPTH} levels of "
+                              "[ ] or { }); a request is one object with an args object")
+    try:
+        return _DECODER.decode(text)
+    except json.JSONDecodeError as e:
+        raise RequestError(None, f"malformed JSON (column {e.colno}: {e.msg}); send one JSON "
+                                 'object per line, e.g. {"id": 1, "cmd": "status"}') from None
+    except RecursionError:  # cannot happen within MAX_DEPTH; never let it reach the loop
+        raise RequestRejected("too_deep", "request nested too deeply") from None
+
+
 # ---------------------------------------------------------------- request validation
 
 def _bad(req_id: Any, message: str) -> RequestError:
@@ -135,6 +219,8 @@ def parse_request(obj: Any) -> Request:
     req_id = obj.get("id")
     if req_id is not None and (isinstance(req_id, bool) or not isinstance(req_id, (int, str))):
         raise _bad(None, '"id" must be an integer or a string')
+    if isinstance(req_id, str) and len(req_id) > MAX_ID_CHARS:
+        raise _bad(None, f'"id" is a string of {len(req_id)} characters; at most {MAX_ID_CHARS}')
     unknown = sorted(set(obj) - _TOP_KEYS)
     if unknown:
         raise _bad(req_id, f"unknown request field(s) {', '.join(unknown)}; "
@@ -311,13 +397,54 @@ def read_token(token_file: Path | str) -> str:
     return token
 
 
+@dataclass(frozen=True)
+class Answer:
+    """Step's answer to one command: a ``command.accepted`` or ``<what>.refused`` event."""
+
+    seq: int
+    ok: bool
+    text: str  # what happened, or why not
+
+
+ANSWERED = ("start", "stop", "reset", "jog", "calibrate")  # their replies wait for step's Answer
+ANSWERS_KEPT = 256
+
+
+@dataclass(eq=False)
+class _Conn:
+    """One API connection, as the slot keeper sees it."""
+
+    task: asyncio.Task[None]
+    tcp: bool
+    pid: int | None  # the peer process (SO_PEERCRED); None over TCP
+    reserved: bool = False
+    last_request: float = 0.0  # loop time the latest request ended (or the connection began)
+    busy: bool = False  # a request is being served
+    farewell: str = ""  # why the server closes it: its last reply
+
+
+def _peer_pid(writer: asyncio.StreamWriter) -> int | None:
+    sock = writer.get_extra_info("socket")
+    opt = getattr(socket, "SO_PEERCRED", None)
+    if sock is None or opt is None:
+        return None
+    try:
+        pid, _uid, _gid = struct.unpack("3i", sock.getsockopt(socket.SOL_SOCKET, opt, struct.calcsize("3i")))
+    except (OSError, struct.error):
+        return None
+    return pid
+
+
 class ApiServer:
     """The control API listener; ``start()`` returns once it accepts connections."""
 
     def __init__(self, socket_path: Path | str, handler: CellHandler, *,
                  tcp_port: int | None = None, token_file: Path | str | None = None,
                  max_line: int = MAX_LINE, max_clients: int = MAX_CLIENTS,
-                 call_timeout: float = 10.0, jog_limits: JogLimits = JogLimits(),
+                 reserved: int = RESERVED_CLIENTS, idle_timeout: float = IDLE_TIMEOUT_S,
+                 reserved_idle: float = RESERVED_IDLE_S, evict_idle: float = EVICT_IDLE_S,
+                 call_timeout: float = 10.0, outcome_timeout: float = OUTCOME_TIMEOUT_S,
+                 jog_limits: JogLimits = JogLimits(),
                  watch: Path | str | None = None, watch_interval: float = 2.0):
         if tcp_port is not None and token_file is None:
             raise ApiStartError("the TCP API listener needs a token file (api.token_file)")
@@ -327,11 +454,16 @@ class ApiServer:
         self.token_file = Path(token_file) if token_file is not None else None
         self.max_line = max_line
         self.max_clients = max_clients
+        self.reserved = reserved
+        self.idle_timeout = idle_timeout
+        self.reserved_idle = reserved_idle
+        self.evict_idle = evict_idle
         self.call_timeout = call_timeout
+        self.outcome_timeout = outcome_timeout
         self.jog_limits = jog_limits
         self._token = b""
         self._seq = 0
-        self._clients: set[asyncio.Task[None]] = set()
+        self._clients: dict[asyncio.Task[None], _Conn] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._stop_event: asyncio.Event | None = None
@@ -518,23 +650,65 @@ class ApiServer:
             else:
                 pending = sig
 
+    # -- connections: slots, idle timeouts -----------------------------------------------------
+    def _admit(self, conn: _Conn, now: float) -> str | None:
+        """Find ``conn`` a slot; returns why not.  All ordinary slots taken: the connection
+        idle longest makes room if it has been idle ``evict_idle``; else a reserved slot, for
+        a local process that holds no other connection (an operator's `cell stop`), so idle
+        or busy clients cannot lock the operator out."""
+        live = [c for c in self._clients.values() if not c.farewell]
+        ordinary = [c for c in live if not c.reserved]
+        if len(ordinary) < self.max_clients:
+            return None
+        victim = max((c for c in ordinary if not c.busy), key=lambda c: now - c.last_request, default=None)
+        if victim is not None and now - victim.last_request >= self.evict_idle:
+            self._close(victim, f"closed to make room: the API is full and this connection was idle "
+                                f"for {now - victim.last_request:.0f} s; reconnect when needed")
+            self.log.info("api.evicted", pid=victim.pid, idle_s=round(now - victim.last_request, 1))
+            return None
+        in_reserve = len(live) - len(ordinary)
+        if not conn.tcp and in_reserve < self.reserved and conn.pid not in {c.pid for c in ordinary}:
+            conn.reserved = True
+            return None
+        return (f"too many API clients ({self.max_clients}, all busy); close an idle `cell jog` "
+                "or display")
+
+    def _close(self, conn: _Conn, why: str) -> None:
+        """Close another task's connection; it says ``why`` as its last reply."""
+        conn.farewell = why  # its slot counts as free from now on
+        conn.task.cancel()
+
+    async def _read(self, reader: asyncio.StreamReader, conn: _Conn) -> bytes | None:
+        """The next chunk; None once the connection has been idle too long."""
+        limit = self.reserved_idle if conn.reserved else self.idle_timeout
+        left = limit - (asyncio.get_running_loop().time() - conn.last_request)
+        try:
+            return await asyncio.wait_for(reader.read(65536), max(left, 0.0))
+        except asyncio.TimeoutError:
+            conn.farewell = f"closed: no request for {limit:g} s (idle timeout); reconnect when needed"
+            self.log.info("api.idle_closed", pid=conn.pid, idle_s=limit, reserved=conn.reserved)
+            return None
+
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
                       tcp: bool) -> None:
         task = asyncio.current_task()
         assert task is not None
-        if len(self._clients) >= self.max_clients:
-            await self._send(writer, _error(None, f"too many API clients ({self.max_clients}); "
-                                                  "close an idle `cell jog` or display"))
+        now = asyncio.get_running_loop().time()
+        conn = _Conn(task, tcp, None if tcp else _peer_pid(writer), last_request=now)
+        refusal = self._admit(conn, now)
+        if refusal is not None:
+            self.log.warning("api.refused_connection", pid=conn.pid, clients=len(self._clients))
+            await self._send(writer, _error(None, refusal))
             writer.close()
             return
-        self._clients.add(task)
+        self._clients[task] = conn
         buf = bytearray()
         discarding = False  # inside an oversize line: drop bytes up to its newline
         try:
             while True:
-                chunk = await reader.read(65536)
+                chunk = await self._read(reader, conn)
                 if not chunk:
-                    break  # EOF; an unterminated last line is dropped
+                    break  # EOF or idle; an unterminated last line is dropped
                 buf += chunk
                 while True:
                     nl = buf.find(b"\n")
@@ -555,13 +729,25 @@ class ApiServer:
                         continue
                     if not line.strip():
                         continue
-                    await self._send(writer, await self._serve_line(line, tcp))
+                    conn.busy = True
+                    try:
+                        await self._send(writer, await self._serve_line(line, tcp, conn))
+                    finally:
+                        conn.busy = False
+                        conn.last_request = asyncio.get_running_loop().time()
         except (ConnectionError, OSError):
             pass  # the client went away; nothing to clean up but the transport
         except asyncio.CancelledError:
-            pass  # server stopping; finishing normally keeps asyncio from logging it
+            pass  # server stopping, or the slot given to another; finishing normally keeps asyncio quiet
+        except Exception:  # a bug here must cost one connection, not the API
+            self.log.exception("api.connection_failed", pid=conn.pid)
         finally:
-            self._clients.discard(task)
+            self._clients.pop(task, None)
+            if conn.farewell and not writer.is_closing():
+                try:
+                    writer.write(json.dumps(_error(None, conn.farewell)).encode() + b"\n")
+                except Exception:  # noqa: BLE001 - best effort: the peer may be gone
+                    pass
             writer.close()
 
     def _oversize(self) -> dict[str, Any]:
@@ -580,14 +766,15 @@ class ApiServer:
         writer.write(data + b"\n")
         await writer.drain()
 
-    async def _serve_line(self, line: bytes, tcp: bool) -> dict[str, Any]:
+    async def _serve_line(self, line: bytes, tcp: bool, conn: _Conn | None = None) -> dict[str, Any]:
         try:
-            obj = json.loads(line.decode("utf-8"))  # explicit: json would guess UTF-16/32
-        except UnicodeDecodeError:
-            return _error(None, "request is not UTF-8 text; send one JSON object per line")
-        except json.JSONDecodeError as e:
-            return _error(None, f"malformed JSON (column {e.colno}: {e.msg}); send one JSON "
-                                'object per line, e.g. {"id": 1, "cmd": "status"}')
+            obj = decode_line(line)
+        except RequestRejected as e:
+            self.log.warning("api.request_rejected", reason=e.name, bytes=len(line),
+                             pid=conn.pid if conn is not None else None)
+            return _error(None, str(e))
+        except RequestError as e:
+            return _error(None, str(e))
         if tcp:
             token = obj.get("token") if isinstance(obj, dict) else None
             if not isinstance(token, str) or not hmac.compare_digest(token.encode(), self._token):
@@ -616,7 +803,44 @@ class ApiServer:
             self.log.exception("api.handler_failed", cmd=req.cmd, id=req.id)
             return _error(req.id, f"internal error in the cell while handling '{req.cmd}': "
                                   f"{type(e).__name__}: {e}; see `journalctl -u cell`")
-        return {"id": req.id, "ok": True, "result": {} if result is None else result}
+        result = {} if result is None else result
+        if req.cmd in ANSWERED and isinstance(result, dict) and isinstance(result.get("seq"), int):
+            return await self._answer(req, result)
+        return {"id": req.id, "ok": True, "result": result}
+
+    async def _answer(self, req: Request, result: dict[str, Any]) -> dict[str, Any]:
+        """The reply to a command once step has accepted or refused it (the handler's
+        ``watch``); a handler without one answers "queued"."""
+        watch = getattr(self.handler, "watch", None)
+        if watch is None:
+            return {"id": req.id, "ok": True, "result": result}
+        loop = asyncio.get_running_loop()
+        got: asyncio.Future[Answer] = loop.create_future()
+
+        def settle(answer: Answer) -> None:
+            if not got.done():
+                got.set_result(answer)
+
+        def deliver(answer: Answer) -> None:  # from the event-sink thread
+            try:
+                loop.call_soon_threadsafe(settle, answer)
+            except RuntimeError:
+                pass  # the API is stopping
+
+        seq = result["seq"]
+        unwatch = watch(seq, deliver)
+        try:
+            answer = await asyncio.wait_for(got, self.outcome_timeout)
+        except asyncio.TimeoutError:
+            return _error(req.id, f"'{req.cmd}' is queued (seq {seq}) but the cell did not accept or "
+                                  f"refuse it within {self.outcome_timeout:g} s; it may still act on it "
+                                  "— see `cell status`")
+        finally:
+            unwatch()
+        if not answer.ok:
+            return _error(req.id, f"{req.cmd} refused: {answer.text}")
+        return {"id": req.id, "ok": True,
+                "result": {**result, "message": f"{req.cmd}: {answer.text}"}}
 
 
 def _error(req_id: Any, message: str) -> dict[str, Any]:
@@ -649,17 +873,56 @@ class RuntimeHandler:
         self.last_refusal: Refusal | None = None
         self.calibration: dict[str, Any] | None = None  # progress of `cell calibrate guide`
         self._refusals = 0
+        self._answers: collections.OrderedDict[int, Answer] = collections.OrderedDict()
+        self._watchers: dict[int, list[Callable[[Answer], None]]] = {}
+        self._answers_lock = threading.Lock()
+        if self.on_event not in runtime.sink.handlers:  # step's answers and refusals come as events
+            runtime.sink.handlers.append(self.on_event)
 
     def on_event(self, ev: Any) -> None:
         """Event-sink handler: remembers the last ``*.refused`` event (a jog outside the
-        workspace, a touch out of order ...) so `cell jog` and `cell status` can show it."""
+        workspace, a touch out of order ...) so `cell jog` and `cell status` can show it, and
+        hands step's answer to a command (it names the command's seq) to whoever waits for it."""
         name = getattr(ev, "name", "")
         fields = ev.as_dict() if hasattr(ev, "as_dict") else {}
+        seq = fields.get("seq")
         if name.endswith(".refused"):
             self._refusals += 1
             self.last_refusal = Refusal(self._refusals, name.rsplit(".", 1)[0], str(fields.get("reason", "")))
+            if isinstance(seq, int):
+                self._settle(Answer(seq, False, self.last_refusal.reason))
+        elif name == "command.accepted" and isinstance(seq, int):
+            self._settle(Answer(seq, True, str(fields.get("detail", ""))))
         elif name.startswith("calib."):
             self._calib_event(name, fields)
+
+    def watch(self, seq: int, deliver: Callable[[Answer], None]) -> Callable[[], None]:
+        """Call ``deliver(answer)`` once step has answered command ``seq`` (at once if it has);
+        returns the function that stops waiting."""
+        with self._answers_lock:
+            answer = self._answers.get(seq)
+            if answer is None:
+                self._watchers.setdefault(seq, []).append(deliver)
+        if answer is not None:
+            deliver(answer)
+
+        def unwatch() -> None:
+            with self._answers_lock:
+                waiting = self._watchers.get(seq, [])
+                if deliver in waiting:
+                    waiting.remove(deliver)
+                if not waiting:
+                    self._watchers.pop(seq, None)
+        return unwatch
+
+    def _settle(self, answer: Answer) -> None:
+        with self._answers_lock:
+            self._answers[answer.seq] = answer  # kept a while: the answer may come before the watcher
+            while len(self._answers) > ANSWERS_KEPT:
+                self._answers.popitem(last=False)
+            waiting = self._watchers.pop(answer.seq, [])
+        for deliver in waiting:
+            deliver(answer)
 
     def _calib_event(self, name: str, f: Mapping[str, Any]) -> None:
         """Follow the operator's calibration steps for status["calibration"].
@@ -817,7 +1080,6 @@ class Ops:
         if self._sighup and threading.current_thread() is threading.main_thread():
             self.server.install_sighup()
         self.runtime.add_slack_hook(self._slack)
-        self.runtime.sink.handlers.append(self.handler.on_event)  # refusals from step reach `cell jog`
         self._thread.start()
         return self
 
