@@ -31,7 +31,7 @@ devices:
   vacuum:   {kind: vacuum,   bus: tool485, unit: 3,  profile: vacuum-ref,  every: 1, stale_ms: 300}
   # e-stop and guard contacts, wired to the gripper's direct inputs (the hard-wired safety chain
   # stops the robot on its own; this lets the cell halt, fault and refuse to start with it)
-  safety:   {kind: safety,   bus: tool485, unit: 2,  profile: safety-ref,  every: 1, stale_ms: 300}
+  safety:   {kind: safety,   bus: tool485, unit: 2,  profile: safety-ref,  every: 2, stale_ms: 300}
   robot:    {kind: robot, driver: robot_tcp, host: 192.168.0.10, port: 43000, poll_hz: 40,
              reply_delay_ms: 10, timeout_ms: 500, stale_ms: 200}  # the server sleeps 10 ms per read
   camera:   {kind: camera, driver: opencv, source: "0", latency_ms: 180, fps: 60,

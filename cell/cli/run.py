@@ -106,9 +106,9 @@ def _stats_writer(cfg: Config, rt: CellRuntime):  # noqa: ANN202
 
 
 def _stage_recipes(rt: CellRuntime, recipes: tuple) -> int:
-    """A validated recipe set: applied by step at the next pick boundary (recorded as a command)."""
-    rt.ctl.pending_recipes = tuple(recipes)
-    return rt.submit(CommandKind.RELOAD, str(len(recipes)))
+    """A validated recipe set: a command of the next scan's input image (so the recording holds
+    it), applied by step at the next pick boundary."""
+    return rt.submit(CommandKind.RELOAD, str(len(recipes)), recipes=tuple(recipes))
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

@@ -125,6 +125,8 @@ class Controller:
         seq: ``command.accepted`` or ``<what>.refused`` (a jog move: once the driver answers)."""
         k = cmd.kind
         if k is CommandKind.RELOAD:
+            if cmd.recipes is not None:
+                self.pending_recipes = tuple(cmd.recipes)
             events.append(Event("recipes.pending", (("generation", cmd.arg),)))
             return
         if k is CommandKind.START:

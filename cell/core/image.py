@@ -10,7 +10,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Mapping
+from typing import Any, Mapping
 
 
 class Health(enum.IntEnum):
@@ -176,6 +176,9 @@ class Command:
     arg: str = ""
     seq: int = 0  # API request id, echoed in events
     jog: JogRequest | None = None  # JOG only
+    # RELOAD only: the validated recipe set (``cell.config.recipes.Recipe``), carried in the
+    # input image so that a recording holds it and its replay applies the same recipes
+    recipes: tuple[Any, ...] | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -99,9 +99,10 @@ class CellRuntime:
         self._deadline: threading.Timer | None = None  # armed by a stop signal (timing.shutdown_ms)
 
     # -- command inbox (any thread) ------------------------------------------------------------
-    def submit(self, kind: CommandKind, arg: str = "", *, jog: JogRequest | None = None) -> int:
+    def submit(self, kind: CommandKind, arg: str = "", *, jog: JogRequest | None = None,
+               recipes: tuple[Any, ...] | None = None) -> int:
         seq = next(self._cmd_seq)  # atomic: the API submits from several worker threads
-        self.inbox.append(Command(kind, arg, seq, jog))
+        self.inbox.append(Command(kind, arg, seq, jog, recipes))
         return seq
 
     # -- the scan ------------------------------------------------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 from cell.fsm.pick_machine import PickJob, PickResult, PickState
+from cell.core.image import Command, CommandKind
 from cell.core.image import CommandKind as K
 from .stand_in_io import ScriptedIO
 
@@ -171,8 +172,8 @@ def test_recipe_reload_waits_for_the_pick_boundary(cfg) -> None:
 
     def hook(i, now, inp, ctl):  # noqa: ANN001
         if ctl.pick.current is PickState.GRASP and "staged" not in seen:
-            seen["staged"] = True
-            ctl.pending_recipes = new
+            seen["staged"] = True  # the reload arrives in the input image, as from the API
+            return replace(inp, commands=(Command(CommandKind.RELOAD, "1", 7, recipes=new),))
         if "staged" in seen and ctl.pick.busy:
             seen.setdefault("busy_old", ctl.recipes is not new)
         return inp

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from cell.track.synthetic import SyntheticPlanner
 from cell.control.controller import Controller
+from cell.core.image import Command
 from cell.core.image import CommandKind as K
 from cell.engine.record import Recorder, read_recording, replay
 from cell.sim.plant_io import RealTimePlant
@@ -15,7 +16,7 @@ from cell.sim.plant_io import RealTimePlant
 from .conftest import MS, cmd
 
 
-def _record(cfg, path: Path, scans: int = 1500) -> None:  # noqa: ANN001
+def _record(cfg, path: Path, scans: int = 1500, reload_at: int | None = None) -> None:  # noqa: ANN001
     ctl = Controller(cfg, SyntheticPlanner(cfg, 50), calibrated=True)
     now = [10 * MS]
     io = RealTimePlant(cfg, clock=lambda: now[0])
@@ -24,6 +25,9 @@ def _record(cfg, path: Path, scans: int = 1500) -> None:  # noqa: ANN001
         inp = io.read()
         if i == 0:
             inp = replace(inp, commands=(cmd(K.START),))
+        if i == reload_at:  # as `cell recipes reload` hands it to the scan: the recipes in the command
+            faster = tuple(replace(r, speed_scale=0.5) for r in cfg.recipes)
+            inp = replace(inp, commands=(Command(K.RELOAD, str(len(faster)), 99, recipes=faster),))
         out = ctl.step(inp, now[0])
         io.write(out)
         rec.add(now[0], inp, out)
@@ -43,6 +47,20 @@ def test_recorded_run_replays_identically(cfg, tmp_path: Path) -> None:
     assert any(r.output.robot for r in rec.records)  # the run did something worth replaying
     res = replay(rec, _fresh(cfg).step)
     assert res.first_difference is None and res.scans == 1500
+
+
+def test_a_recipe_reload_is_in_the_recording_and_replays_identically(cfg, tmp_path: Path) -> None:
+    path = tmp_path / "run.rec"
+    _record(cfg, path, scans=3000, reload_at=600)
+    rec = read_recording(path)
+    applied = [r for r in rec.records if any(e.name == "recipes.applied" for e in r.output.events)]
+    assert applied, "the reload never reached a pick boundary in the run"
+    res = replay(rec, _fresh(cfg).step)  # a fresh controller, nothing but the recording
+    assert res.first_difference is None and res.scans == 3000
+    # the recipes changed the outputs: without them the replay differs after the reload
+    stripped = [replace(r, input=replace(r.input, commands=())) if i == 600 else r for i, r in enumerate(rec.records)]
+    res = replay(replace(rec, records=stripped), _fresh(cfg).step)
+    assert res.first_difference is not None and res.first_difference >= 600
 
 
 def test_altered_input_reports_first_differing_scan(cfg, tmp_path: Path) -> None:

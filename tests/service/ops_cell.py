@@ -79,10 +79,11 @@ class RecordingRuntime(CellRuntime):
         self.lock = threading.Lock()
         self.commands: list[Command] = []
 
-    def submit(self, kind: CommandKind, arg: str = "", *, jog: JogRequest | None = None) -> int:
+    def submit(self, kind: CommandKind, arg: str = "", *, jog: JogRequest | None = None,
+               recipes: tuple[Any, ...] | None = None) -> int:
         with self.lock:
-            seq = super().submit(kind, arg, jog=jog)
-            self.commands.append(Command(kind, arg, seq, jog))
+            seq = super().submit(kind, arg, jog=jog, recipes=recipes)
+            self.commands.append(Command(kind, arg, seq, jog, recipes))
         return seq
 
 
@@ -150,6 +151,16 @@ class OpsCell:
 
     def state(self) -> str:
         return self.runtime.ctl.cell.state
+
+    def staged_recipes(self) -> tuple:
+        """The newest recipe set: in a reload command still on its way to the scan, staged by
+        step for the pick boundary, or applied."""
+        ctl = self.runtime.ctl
+        sent = [c.recipes for c in self.commands if c.kind is CommandKind.RELOAD and c.recipes is not None]
+        pending, applied = ctl.pending_recipes, ctl.recipes
+        if sent and pending is None and applied is not sent[-1]:
+            return sent[-1]
+        return pending or applied
 
     def robot(self) -> tuple[float, float, float, float]:
         r = self.runtime.inputs.robot

@@ -30,8 +30,7 @@ from ops_helpers import REPO, wait_until
 
 
 def _recipes_in_use(cell) -> tuple:  # noqa: ANN001
-    ctl = cell.runtime.ctl
-    return ctl.pending_recipes or ctl.recipes
+    return cell.staged_recipes()
 
 
 @pytest.mark.parametrize("content, words", [

@@ -19,9 +19,7 @@ def reloads(cell) -> list[int]:  # noqa: ANN001
 
 
 def glass_priority(cell) -> int:  # noqa: ANN001
-    ctl = cell.runtime.ctl
-    recipes = ctl.pending_recipes or ctl.recipes  # staged, or applied at the pick boundary
-    return next(r.priority for r in recipes if r.category == "glass_bottle")
+    return next(r.priority for r in cell.staged_recipes() if r.category == "glass_bottle")
 
 
 @pytest.fixture
@@ -48,8 +46,7 @@ def test_commands_and_recipes(rig):
         assert res["valid"] and "glass_bottle" in res["recipes"]
         res = cl.call("recipes_reload")
         assert reloads(cell) == [res["generation"]]
-        assert {r.category for r in cell.runtime.ctl.pending_recipes or cell.runtime.ctl.recipes} \
-            == set(res["recipes"])
+        assert {r.category for r in cell.staged_recipes()} == set(res["recipes"])
 
         bad = cell.cfg.paths.recipes / "glass_bottle.yaml"
         bad.write_text(bad.read_text().replace("force_n: 20,", "force_n: 20, forse_n: 3,")
