@@ -3,9 +3,10 @@
 Two policies behind one interface (the pick state machine drives either):
 
 - ``choose(now_ns, robot, targets, belt) -> PickPlan | None``
-- ``move_for(plan, stage, now_ns, belt, robot=None) -> MoveSpec | None``: the flange move to
-  command for a stage (APPROACH, DESCEND, GRASP, LIFT); ``plan.stream`` says whether GRASP is
-  re-sent every scan (intercept tracks the belt) or sent once (baseline's slow trace move).
+- ``move_for(plan, stage, now_ns, belt, robot=None) -> MoveSpec | None``: the flange move for a
+  stage (APPROACH, DESCEND, GRASP, LIFT).  The pick machine takes the baseline's from it (its
+  script); an intercept plan (``plan.stream``) is followed by the machine itself, each move
+  planned to its end from ``track_fn`` -- its ``move_for`` serves the benches and the tests.
 - ``should_abandon(plan, now_ns, belt) -> str | None``
 - ``tick_ok(now_ns) -> bool``: the baseline acts only on 30 ms ticks (the reference's polling).
 - ``script(plan, belt) -> ReferenceScript | None``: the moves the pick machine sends for the
@@ -83,7 +84,7 @@ class PickPlan:
     v_mm_s: float  # belt speed at t_plan
     lead_ns: int  # robot lag: stream where the object will be this much later
     belt_map: BeltMap
-    stream: bool  # re-send GRASP targets every scan
+    stream: bool  # True: the pick machine follows the object (track_fn); False: the reference's script
     halt_after_close: bool  # baseline: HALT the trace move after the close time
     reasons: tuple[str, ...] = ()
     # the tool must be on the object by this time for the whole grasp to stay reachable
