@@ -219,7 +219,9 @@ class RobotCommand:
     accel_pct: float = 100.0
     decel_pct: float = 100.0
     scurve: int = 0
-    straight: bool = False
+    # a straight line (l1), as the reference server's default (ace.cs) and its client always
+    # move; l0 (joint-interpolated) curves on a Delta, and near the belt that path is not planned
+    straight: bool = True
     wait: bool = False
     on: bool = True  # POWER / CONTROLLER argument
 

@@ -382,7 +382,7 @@ class PickMachine:
                 self._enter("arrived", now_ns)
             return ()
         end, _ = self._plan_to(self._from(rb), job.travel_z, self._travel_pct, now_ns)
-        return self._send(((end, self._travel_pct, False),))
+        return self._send(((end, self._travel_pct, True),))
 
     def _descend(self, inp: InputImage, now_ns: int) -> tuple[RobotCommand, ...]:
         """Down onto the moving object; ``touched`` once a position sample shows the tool at
@@ -425,7 +425,7 @@ class PickMachine:
             over, t_over = self._plan_to(self._from(rb), job.search_z, self._travel_pct, now_ns)
             # down at the search speed, along the belt as fast as the belt goes
             down_s = self._move_s(over, (*over[:2], job.grasp_z, over[3]), job.search_speed_pct)
-            return self._send(((over, self._travel_pct, False), self._follow(over, t_over, job.grasp_z, down_s)))
+            return self._send(((over, self._travel_pct, True), self._follow(over, t_over, job.grasp_z, down_s)))
         if inp.vacuum.pressure_kpa <= job.contact_kpa and inp.vacuum.t_ns > self._search_ns:
             # the cup met a surface: stop there (a little into the bellows) and let it seal
             self._hold_z = max(job.grasp_z, rb.z - job.press_mm)
@@ -522,7 +522,7 @@ class PickMachine:
         pct = self._pct_for(math.dist(down[:3], end[:3]) / ((t_end - t_on_ns) / _NS_PER_S))
         ramp_s = 2.0 * self._move_s(down, end, pct) - self._move_s(down, _beyond(down, end), pct)
         back = (*job.track(t_on_ns - int(0.5 * ramp_s * _NS_PER_S)), z, job.yaw_deg)
-        return (back, self._approach_pct, False), (end, pct, True)
+        return (back, self._approach_pct, True), (end, pct, True)
 
     def _pct_for(self, mm_s: float) -> float:
         """The speed percent at which the robot cruises at ``mm_s`` (from the move-time model:

@@ -110,7 +110,7 @@ def _pct(v: float) -> int:
 
 
 def format_move(op: str, x: float, y: float, z: float, r: float, f: float = 100, a: float = 100,
-                d: float = 100, s: int = 0, straight: bool = False, wait: bool = False) -> str:
+                d: float = 100, s: int = 0, straight: bool = True, wait: bool = False) -> str:
     if op not in ("MA", "MI"):
         raise ValueError(f"not a move op: {op!r}")
     sc = int(min(max(s, 0), 8))

@@ -54,7 +54,7 @@ class MoveSpec:
     r: float
     speed_pct: float
     wait: bool = False  # the reference waits for a move to finish (w1)
-    straight: bool = False
+    straight: bool = True  # the reference server's default (ace.cs), which its client never changes
     halt_after_s: float | None = None  # baseline trace: HALT this long after the move starts
 
 

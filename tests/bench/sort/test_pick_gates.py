@@ -216,7 +216,7 @@ def test_a_scripted_job_sends_each_move_once_and_goes_on_when_its_w1_reply_is_in
     moves = [(now, st, pose, c) for now, st, pose, cmds in sent for c in cmds if c.op is RobotOp.MOVE]
     ap, de, gr = moves[:3]
     # sent as the script gave them (no rounding), w1 where the script says; the first on a tick
-    assert (ap[3].x, ap[3].y, ap[3].z) == (100.123456, 0.5, -880.0) and not ap[3].straight and ap[3].wait
+    assert (ap[3].x, ap[3].y, ap[3].z) == (100.123456, 0.5, -880.0) and ap[3].straight and ap[3].wait
     assert (de[3].x, de[3].z) == (100.123456, BELT_Z + 3.0) and de[3].wait
     assert gr[3].straight and gr[3].speed_pct == 0.1 and not gr[3].wait
     assert (ap[0] // MS) % TICK_MS == 0

@@ -6,8 +6,12 @@ from cell.io import robot_protocol as rp
 
 
 def test_format_move_matches_reference_example():
+    # straight unless asked otherwise: the reference server's default (ace.cs Straight=true), which
+    # its client never changes
     c = RobotCommand(RobotOp.MOVE, 1, x=10.5, y=-3, z=-900, r=0, speed_pct=100, wait=True)
-    assert rp.format_request(c) == "<MA:x10.5,y-3,z-900,r0,f100,a100,d100,s0,l0,w1>"
+    assert rp.format_request(c) == "<MA:x10.5,y-3,z-900,r0,f100,a100,d100,s0,l1,w1>"
+    c = RobotCommand(RobotOp.MOVE, 1, x=10.5, y=-3, z=-900, r=0, speed_pct=100, straight=False)
+    assert rp.format_request(c) == "<MA:x10.5,y-3,z-900,r0,f100,a100,d100,s0,l0,w0>"
 
 
 def test_format_other_commands():
