@@ -190,9 +190,9 @@ class Controller:
         return "no reason" if f is None else f.reason.value + (f": {f.detail}" if f.detail else "")
 
     def _start_problem(self, inp: InputImage) -> tuple[FaultReason, str] | None:
-        if inp.safety.estop:
+        if _estop(inp):
             return FaultReason.ESTOP, "emergency stop pressed"
-        if not inp.safety.guard_closed:
+        if _guard_open(inp):
             return FaultReason.GUARD_OPEN, "the guard is open"
         if not self.calibrated:
             return FaultReason.CALIBRATION_MISSING, "no valid calibration file"
@@ -219,7 +219,7 @@ class Controller:
         f = self.cell.fault
         if f is None:
             return False
-        if inp.safety.estop or (f.reason is FaultReason.GUARD_OPEN and not inp.safety.guard_closed):
+        if _estop(inp) or (f.reason is FaultReason.GUARD_OPEN and _guard_open(inp)):
             return False
         if f.reason in (FaultReason.DEVICE_LOST, FaultReason.DEVICE_ERROR, FaultReason.ROBOT_ERROR):
             return self._unhealthy(inp) is None
@@ -255,12 +255,12 @@ class Controller:
         state = self.cell.current
         if state is CellState.FAULT:
             return
-        if inp.safety.estop:
+        if _estop(inp):
             self._fault(FaultReason.ESTOP, "emergency stop pressed", now, events, robot)
             return
         # the guard may stand open while only the operator moves the robot (idle: maintenance
         # and jogging; calibration: the touches are jogged); sorting halts in the scan that sees it
-        if not inp.safety.guard_closed and state is CellState.RUN:
+        if _guard_open(inp) and state is CellState.RUN:
             self._fault(FaultReason.GUARD_OPEN, "the guard opened", now, events, robot)
             return
         if inp.watchdog_trips > self.watchdog_trips:
@@ -456,6 +456,17 @@ class Controller:
                       red=state is CellState.FAULT)
         return OutputImage(robot=robot, gripper=gripper, valve_on=valve, conveyor=self.belt, lamps=lamps,
                            events=events)
+
+
+def _estop(inp: InputImage) -> bool:
+    """The e-stop reads pressed on a safety device that answers.  Before its first answer (or
+    once it stops answering) the reading means nothing: the device's own health is the fault
+    (device_lost while running; a start is refused)."""
+    return inp.safety.estop and inp.safety.health is Health.OK
+
+
+def _guard_open(inp: InputImage) -> bool:
+    return not inp.safety.guard_closed and inp.safety.health is Health.OK
 
 
 def _command_latency_ms(cfg: Config) -> float:

@@ -204,3 +204,17 @@ def test_jog_in_idle(cfg) -> None:
     assert not out.conveyor.run and not out.valve_on
     assert [c.z for c in out.robot if c.op is RobotOp.MOVE] == [-790.0]
     assert names(out).count("jog.refused") == 2
+
+
+def test_a_safety_device_not_answering_yet_is_its_health_not_an_estop(cfg) -> None:
+    # before its first answer the safety device reads unsafe (pressed, open) with health offline:
+    # an idle cell does not fault on that reading, and a start is refused by the device's health
+    ctl, _ = make(cfg)
+    silent = replace(healthy().safety, estop=True, guard_closed=False, health=Health.OFFLINE)
+    ctl.step(healthy(0, safety=silent), 0)
+    assert ctl.cell.current is CellState.IDLE
+    ctl.step(healthy(MS, safety=silent, commands=(cmd(K.START),)), MS)
+    assert ctl.cell.fault is not None and ctl.cell.fault.reason is FaultReason.DEVICE_LOST
+    assert "safety" in ctl.cell.fault.detail
+    ctl.step(healthy(2 * MS, commands=(cmd(K.RESET),)), 2 * MS)
+    assert ctl.cell.current is CellState.IDLE
