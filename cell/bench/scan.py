@@ -96,23 +96,51 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
     return d
 
 
-def main(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config)
-    d = run_scan_bench(cfg, args.period_ms, args.seconds, args.load, args.rt, tuple(args.cpu or ()), args.targets,
-                       args.empty)
-    if args.json:
-        print(json.dumps(d))
-        return 0
-    la, sc = d["lateness_us"], d["scan_us"]
-    print(f"scan benchmark on {d['host']} ({'with' if args.load else 'without'} load, {d['targets']} targets, "
+def run_with_floor(cfg: Config, period_ms: float, seconds: float, load: bool, rt: int = 0,
+                   cpus: tuple[int, ...] = (), targets: int = 50) -> dict[str, object]:
+    """The host's floor (the empty step) and the cell's step, back to back under the same load,
+    so a figure is always read against what the host alone did in the same minute: half the
+    time each, the floor first."""
+    floor = run_scan_bench(cfg, period_ms, seconds / 2.0, load, rt, cpus, targets, empty=True)
+    cell = run_scan_bench(cfg, period_ms, seconds / 2.0, load, rt, cpus, targets)
+    f_rate, c_rate = float(floor["overrun_rate"]), float(cell["overrun_rate"])  # type: ignore[arg-type]
+    return {"cell": cell, "floor": floor,
+            # the cell's overrun rate against the host's own (inf: the floor had none, the cell some)
+            "overrun_ratio": (c_rate / f_rate) if f_rate > 0 else (0.0 if c_rate == 0 else float("inf")),
+            "lateness_p99_over_floor_us": cell["lateness_us"]["p99"] - floor["lateness_us"]["p99"]}  # type: ignore[index]
+
+
+def _print(d: dict[str, object], title: str) -> None:
+    la, sc = d["lateness_us"], d["scan_us"]  # type: ignore[index]
+    print(f"{title} on {d['host']} ({'with' if d['load'] else 'without'} load, {d['targets']} targets, "
           f"{d['planner']}, state {d['state']})")
     print(f"  period        {d['period_ms']:.3f} ms   cycles {d['cycles']}")
     print(f"  lateness  µs  p50 {la['p50']:8.1f}  p99 {la['p99']:8.1f}  p99.9 {la['p999']:8.1f}  max {la['max']:8.1f}")
     print(f"  scan      µs  p50 {sc['p50']:8.1f}  p99 {sc['p99']:8.1f}  max {sc['max']:8.1f}")
     print(f"  overruns      {d['overruns']}  (rate {d['overrun_rate']:.2e}; in {d['overrun_events']} stalls, "
           f"the longest {d['longest_stall_ms']:.1f} ms)")
-    for n in d["notes"]:
+    for n in d["notes"]:  # type: ignore[attr-defined]
         print(f"  note: {n}")
+
+
+def main(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config)
+    cpus = tuple(args.cpu or ())
+    if args.empty or args.no_floor:
+        d = run_scan_bench(cfg, args.period_ms, args.seconds, args.load, args.rt, cpus, args.targets, args.empty)
+        if args.json:
+            print(json.dumps(d))
+        else:
+            _print(d, "host floor (empty step)" if args.empty else "scan benchmark")
+        return 0
+    both = run_with_floor(cfg, args.period_ms, args.seconds, args.load, args.rt, cpus, args.targets)
+    if args.json:
+        print(json.dumps(both))
+        return 0
+    _print(both["floor"], "host floor (empty step, first half)")  # type: ignore[arg-type]
+    _print(both["cell"], "the cell's step (second half)")  # type: ignore[arg-type]
+    print(f"  against the floor: overrun rate x{both['overrun_ratio']:.2f}, "
+          f"lateness p99 {both['lateness_p99_over_floor_us']:+.1f} µs")
     return 0
 
 
@@ -126,6 +154,8 @@ def register_bench(bench: argparse._SubParsersAction) -> None:
     p.add_argument("--cpu", type=int, action="append", help="pin the scan to this CPU (repeatable)")
     p.add_argument("--targets", type=int, default=50)
     p.add_argument("--empty", action="store_true",
-                   help="a step that does nothing: the host's own lateness and overruns, for comparison")
+                   help="only a step that does nothing: the host's own lateness and overruns")
+    p.add_argument("--no-floor", action="store_true",
+                   help="only the cell's step (by default the host's floor runs first, half the time each)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=main)

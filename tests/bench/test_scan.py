@@ -19,3 +19,17 @@ def test_scan_bench_empty_step_is_the_hosts_floor():
     d = run_scan_bench(load_config(), period_ms=2.0, seconds=0.5, load=False, empty=True)
     assert d["planner"] == "none (empty step)" and d["state"] == "idle" and d["picks"] == 0
     assert d["cycles"] > 50
+
+
+def test_one_invocation_reports_the_cell_beside_the_hosts_floor(capsys):
+    from cell.cli.main import main
+
+    assert main(["bench", "scan", "--seconds", "1", "--targets", "10", "--json"]) == 0
+    import json
+    d = json.loads(capsys.readouterr().out)
+    assert d["floor"]["planner"] == "none (empty step)" and d["cell"]["planner"] == "FeedPlanner"
+    assert d["floor"]["cycles"] > 50 and d["cell"]["cycles"] > 50
+    assert "overrun_ratio" in d and "lateness_p99_over_floor_us" in d
+    assert main(["bench", "scan", "--seconds", "1", "--targets", "10"]) == 0
+    text = capsys.readouterr().out
+    assert "host floor" in text and "the cell's step" in text and "against the floor" in text
