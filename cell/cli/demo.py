@@ -89,6 +89,7 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
         writer = _stats_writer(cfg, rt)
         # wait for the devices and the vision worker before starting (READY, as the service does)
         rt.io.wait_ready(30.0)
+        floor = _host_floor(cfg)
         rt.submit(CommandKind.START)
         stats = rt.run(duration_s=seconds, install_signals=True)
         writer.close()
@@ -111,7 +112,17 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
             "self_reported": {"ok": status["picks_ok"], "picks": own,
                               "success_rate": status["picks_ok"] / own if own else math.nan},
             "state": status["state"], "fault": status["fault"], "scan": stats.as_dict(),
-            "truth_log": str(truth_path)}
+            "host_floor": floor, "truth_log": str(truth_path)}
+
+
+def _host_floor(cfg: Config, seconds: float = 5.0) -> dict[str, Any]:
+    """The host's own lateness and overruns just before the run, with the simulator, the vision
+    worker and the drivers already going: the same engine with a step that does nothing."""
+    from cell.bench.scan import run_scan_bench
+
+    d = run_scan_bench(cfg, cfg.timing.scan_period_ms, seconds, load=False, empty=True)
+    return {"seconds": seconds, "lateness_us": d["lateness_us"], "overrun_rate": d["overrun_rate"],
+            "overruns": d["overruns"], "overrun_events": d["overrun_events"], "longest_stall_ms": d["longest_stall_ms"]}
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -129,8 +140,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
           f"{d['picks_per_hour']:.0f} successful picks/h, recovery {d['recovery']:.1%}")
     sr = d["self_reported"]
     print(f"  cell's own count: {sr['ok']} of {sr['picks']} picks ({sr['success_rate']:.1%})")
-    la = d["scan"]["lateness_us"]
-    print(f"  scan lateness p99 {la['p99']:.0f} µs, overruns {d['scan']['overruns']}; final state {d['state']}")
+    sc, fl = d["scan"], d["host_floor"]
+    la, fla = sc["lateness_us"], fl["lateness_us"]
+    print(f"  scan lateness p50 {la['p50']:.0f} µs, p99 {la['p99']:.0f} µs; overruns {sc['overruns']} "
+          f"(rate {sc['overrun_rate']:.1e}) in {sc['overrun_events']} stalls, the longest {sc['longest_stall_ms']:.1f} ms")
+    host = fl["overrun_rate"] * sc["cycles"]
+    print(f"  host floor ({fl['seconds']:g} s, empty step, just before): lateness p99 {fla['p99']:.0f} µs, overrun rate "
+          f"{fl['overrun_rate']:.1e}: about {host:.0f} of the {sc['overruns']} overruns are the host's own")
+    print(f"  final state {d['state']}")
     return 0
 
 
