@@ -235,9 +235,13 @@ class _Servers:
         self.modbus: DevicesHandle | None = None
         self.robot_server: RobotServer | None = None
 
+    def _serve_modbus(self, port: int) -> DevicesHandle:
+        o = self.opt
+        return serve_devices(self.plant, o.host, port, rtu=o.rtu, baud=o.baud, realtime=True)
+
     def start(self) -> tuple[str, str, str | None]:
         o = self.opt
-        self.modbus = serve_devices(self.plant, o.host, o.modbus_port, rtu=o.rtu, baud=o.baud, realtime=True)
+        self.modbus = self._serve_modbus(o.modbus_port)
         try:
             self.robot_server = RobotServer(self.robot, o.host, o.robot_port, realtime=True)
             rport = self.robot_server.start()
@@ -253,6 +257,18 @@ class _Servers:
             self.robot_server.stop()
         if self.modbus is not None:
             self.modbus.stop()
+
+    def kill_modbus(self) -> None:
+        """Every Modbus peer goes away at once (they share one listener): listener and
+        connections closed, as a peer losing power."""
+        if self.modbus is not None:
+            self.modbus.stop()
+
+    def restart_modbus(self) -> None:
+        """Serve the Modbus peers again on the same port; like a power-cycled device, the
+        gripper's command table is empty again (the drivers write it on reconnecting)."""
+        assert self.modbus is not None and self.modbus.tcp_address is not None
+        self.modbus = self._serve_modbus(self.modbus.tcp_address[1])
 
 
 class LiveDevices:
@@ -422,6 +438,8 @@ class LiveSim:
             self.world.truth.sink = self._truth_file
         self.loop = RealTimeLoop(self._step, int(self.opt.period_ms * 1e6))
         self.addresses: LiveAddresses | None = None
+        # fault injection: the camera goes quiet (frames are drawn, never sent; the link stays up)
+        self.camera_cut = False
 
     def _step(self, now: int) -> None:
         cam = self.world.camera
@@ -450,6 +468,8 @@ class LiveSim:
                 img = img.image
             else:
                 self._pending.popleft()
+            if self.camera_cut:
+                continue
             self.frame_server.publish(img, f.t_exposure_ns, f.seq)
             self.frame_stats.published += 1
             self.frame_stats.last_exposure_ns = f.t_exposure_ns
@@ -457,6 +477,17 @@ class LiveSim:
     @property
     def modbus(self) -> DevicesHandle | None:
         return self._servers.modbus
+
+    @property
+    def robot_server(self) -> RobotServer | None:
+        """The robot peer (fault injection: ``mute``, ``garbage``, ``stop``/``start``)."""
+        return self._servers.robot_server
+
+    def kill_modbus(self) -> None:
+        self._servers.kill_modbus()
+
+    def restart_modbus(self) -> None:
+        self._servers.restart_modbus()
 
     def start(self) -> LiveAddresses:
         robot, modbus, rtu = self._servers.start()
