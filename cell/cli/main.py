@@ -33,6 +33,7 @@ BENCHES = (
     "cell.bench.track",
     "cell.bench.world",
     "cell.bench.sim_live",
+    "cell.bench.faults",
     "cell.cli.modbus",
     "cell.cli.robot",
 )
