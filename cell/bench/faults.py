@@ -685,6 +685,7 @@ def _merge(rows: list[Row]) -> Row:
         return None if any(v is None for v in vals) else max(vals)  # type: ignore[type-var]
     return replace(worst, detected=all(r.detected for r in rows), in_time=all(r.in_time for r in rows),
                    detect_ms=top([r.detect_ms for r in rows]), recover_ms=top([r.recover_ms for r in rows]),
+                   detect_lo_ms=top([r.detect_lo_ms for r in rows]),
                    outside=sum(r.outside for r in rows),
                    integrity=next((r.integrity for r in rows if r.integrity != "ok"), "ok"),
                    passed=all(r.passed for r in rows), runs=len(rows),

@@ -3,6 +3,7 @@
 The rows must say the fault was named in status, the cell came back by reset and start, no
 move left the workspace, the database is intact and nothing was left running.  Whether each
 detection was within its limit is the benchmark's figure on a quiet host, not asserted here.
+About 35 s on a loaded 2-core host (load 5), so it is in the default suite.
 """
 from __future__ import annotations
 
@@ -12,12 +13,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.mark.slow
 def test_estop_and_camera_are_named_recovered_and_leave_nothing_behind() -> None:
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     p = subprocess.run([sys.executable, "-m", "cell", "bench", "faults", "--only", "estop,camera", "--repeat", "1",
