@@ -18,6 +18,10 @@ sent after it) still showed the cell unfaulted.
 
 The bench's cell.yaml is the given one with the simulator's ports, its own paths and
 ``vision.on_down: fault`` (the default, ``pause``, idles the cell without a reason in status).
+The cell finishes a pick in flight before it faults on a lost camera, so the camera's limit is
+its ``stale_ms`` plus ``timing.pick_timeout_ms``.  In the simulator every Modbus device shares
+one TCP link: a frozen unit holds the link for its timeouts, so another device (the encoder,
+150 ms) may be the one named stale first.
 """
 from __future__ import annotations
 
@@ -382,6 +386,8 @@ def _watch(b: Bench, row: Row, t0: float, expected: tuple[str, ...], safety: str
     prev_send = t0
     seen_input_at: float | None = None
     scan_s = b.cfg.timing.scan_period_ms / 1e3
+    # fine near short limits; a status every few ms for seconds would load the cell itself
+    poll_s = max(0.005, (row.limit_ms or 0.0) / 1e3 / 50)
     while True:
         t_send = time.monotonic()
         st = b.status()
@@ -408,7 +414,7 @@ def _watch(b: Bench, row: Row, t0: float, expected: tuple[str, ...], safety: str
             row.notes.append(f"no fault within {timeout:g} s: {_brief(st)}")
             return st
         prev_send = t_send
-        time.sleep(0.005)
+        time.sleep(poll_s)
 
 
 def run_fault(b: Bench, f: Fault) -> Row:
@@ -429,11 +435,21 @@ def run_fault(b: Bench, f: Fault) -> Row:
     return row
 
 
-def _inject(b: Bench, f: Fault, row: Row) -> None:
-    """Break it, watch status until the fault is named, take the fault away, reset and start."""
-    t0 = time.monotonic()
-    f.inject(b)
-    _watch(b, row, t0, f.expected, safety={"estop": "estop", "guard": "guard"}.get(f.name, ""))
+def _inject(b: Bench, f: Fault, row: Row, attempts: int = 3) -> None:
+    """Break it, watch status until the fault is named, take the fault away, reset and start.
+    A fault of another reason first (a device gone stale on a loaded host) is noted, cleared,
+    and the injection tried again at the next pick."""
+    for attempt in range(attempts):
+        row.detected, row.in_time, row.detect_ms, row.detect_lo_ms, row.reason = False, True, None, None, ""
+        t0 = time.monotonic()
+        f.inject(b)
+        _watch(b, row, t0, f.expected, safety={"estop": "estop", "guard": "guard"}.get(f.name, ""))
+        if row.detected or not row.reason or attempt == attempts - 1:
+            break
+        row.notes.append(f"another fault came first, injected again: {row.reason}")
+        f.remove(b)
+        b.start_cell()
+        b.wait_picking()
     if row.detect_ms is None:
         row.in_time = False
     t1 = time.monotonic()
