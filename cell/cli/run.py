@@ -22,8 +22,9 @@ def cmd_check(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     resolve_profiles(driven(cfg.devices.values()))  # a device's register profile is checked too
     require_reachable(cfg)  # home and bins within the robot's reach
+    calibration = _calibration_line(cfg)  # (and the pick window within it: before "OK" is printed)
     print(summary(cfg))
-    print(_calibration_line(cfg))
+    print(calibration)
     return 0
 
 
@@ -37,7 +38,12 @@ def _calibration_line(cfg: Config) -> str:
     except CalibFileError as exc:
         return "  calibration NOT usable, the cell will not sort until it is fixed:\n" + \
             "\n".join(f"    {line}" for line in str(exc).splitlines())
-    return f"  calibration {cf.path}: OK ({cf.result.method}, {cf.created_utc or 'undated'})"
+    from cell.track.window import require_window_in_reach
+
+    reach = require_window_in_reach(cfg, cf.result)  # none of it in reach: a configuration error
+    shares = ", ".join(f"{tool} {share:.0%}" for tool, share in reach.items())
+    return (f"  calibration {cf.path}: OK ({cf.result.method}, {cf.created_utc or 'undated'}); pick window in "
+            f"reach (of points sampled a belt width either side of the board): {shares}")
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -15,8 +15,11 @@ def build_planner(cfg: Config, calibration: Any, *, synthetic_targets: int | Non
     if calibration is None:
         return SyntheticPlanner(cfg, synthetic_targets or 50)
     from cell.track.planner import TrackingPlanner
+    from cell.track.window import require_window_in_reach
 
-    return TrackingPlanner(cfg, getattr(calibration, "result", calibration))
+    result = getattr(calibration, "result", calibration)
+    require_window_in_reach(cfg, result)  # a window the robot cannot reach would never be picked
+    return TrackingPlanner(cfg, result)
 
 
 def build_controller(cfg: Config, calibration: Any, synthetic: bool) -> Controller:

@@ -172,3 +172,27 @@ def test_a_bin_or_home_out_of_the_robots_reach_is_refused_by_check_and_at_start(
     _edit(cfg, "home: [0, 0, -790]", "home: [380, 300, -790]")  # the server's frame rule
     assert main(["check", "--config", str(cfg)]) == 1
     assert "home [380, 300, -790]" in capsys.readouterr().err
+
+
+def test_a_pick_window_out_of_reach_for_a_tool_is_refused_by_check_and_at_start(cellcopy: Path, capsys) -> None:
+    from cell.bench.simcalib import run_sim_calibration
+    from cell.calib.calfile import write_calibration
+    from cell.cli.main import main
+    from cell.engine.wiring import build_controller
+    from cell.sim.scenario import load_scenario
+
+    cfg = cellcopy / "cell.yaml"
+    cal = run_sim_calibration(load_scenario("paper-clean"), 101)
+    _edit(cfg, "calibration: var/calibration.yaml", f"calibration: {cellcopy / 'calibration.yaml'}")
+    write_calibration(cellcopy / "calibration.yaml", cal.calib)
+    assert main(["check", "--config", str(cfg)]) == 0
+    out = capsys.readouterr().out
+    assert "pick window in reach" in out and "gripper" in out and "suction" in out
+    # the cup's offset typed ten times too long: no carton or bag could ever be picked
+    _edit(cfg, "offset_mm: [157, 0, -20]", "offset_mm: [1570, 0, -20]")
+    assert main(["check", "--config", str(cfg)]) == 1
+    captured = capsys.readouterr()
+    assert "OK" not in captured.out  # nothing said fine before the refusal
+    assert "tools.suction.offset_mm" in captured.err and "never pick bag, carton" in captured.err
+    with pytest.raises(ConfigError):
+        build_controller(load_config(cfg), cal.calib, synthetic=False)
