@@ -1,26 +1,22 @@
 """Shared fixtures: a plant, its simulated peers on real sockets / a real pty, and drivers."""
 from __future__ import annotations
 
-import time
 from typing import Callable, Iterator
 
 import pytest
 
-from cell.config.devices import ConveyorSpec, EncoderSpec, GripperSpec, ModbusDeviceSpec, VacuumSpec
+from cell.config.devices import (
+    ConveyorSpec,
+    EncoderSpec,
+    GripperSpec,
+    ModbusDeviceSpec,
+    VacuumSpec,
+)
 from cell.io.devices import ModbusDevice, build_modbus_devices
 from cell.io.modbus import BusSpec
 from cell.sim.modbus_server import DevicesHandle, serve_devices
 from cell.sim.plant_devices import Plant
-
-
-def wait_until(pred: Callable[[], bool], timeout: float = 5.0, step: float = 0.01) -> bool:
-    """Poll ``pred`` until true; generous timeout (shared, noisy machine), no timing asserts."""
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
+from tests.waiting import wait_until  # noqa: F401 - the tests here import it from this conftest
 
 
 def reference_specs(stale_ms: float = 300.0, slow_every: int = 5) -> list[ModbusDeviceSpec]:

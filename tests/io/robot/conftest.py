@@ -1,18 +1,9 @@
 import socket
 import threading
-import time
 
 import pytest
 
-
-def wait_until(pred, timeout=5.0, period=0.005):
-    """Poll pred() until true; returns its last value (tests assert on it, no timing asserts)."""
-    end = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v or time.monotonic() > end:
-            return v
-        time.sleep(period)
+from tests.waiting import wait_until  # noqa: F401 - the tests here import it from this conftest
 
 
 class FakeRobotServer:

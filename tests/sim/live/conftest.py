@@ -6,23 +6,18 @@ import select
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Callable, Iterator
 
 import pytest
 
+from tests.waiting import wait_until as _wait_until
+
 ROOT = Path(__file__).resolve().parents[3]
 
 
-def wait_until(pred: Callable[[], bool], timeout: float = 8.0, step: float = 0.01) -> bool:
-    """Poll ``pred`` until true; generous timeout (shared, noisy machine), no timing asserts."""
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
+def wait_until(pred: Callable[[], object], timeout: float = 8.0) -> object:
+    return _wait_until(pred, timeout)  # live processes start slower: 8 s
 
 
 class SimProcess:
