@@ -13,7 +13,7 @@ class BeltTracker:
 
     __slots__ = (
         "ke", "_cap", "_t", "_c", "_n", "_head", "_v_cps", "_window_ns", "_stale_ns",
-        "duplicates", "late", "samples",
+        "duplicates", "late", "samples", "refit_ns", "_fit_t",
     )
 
     def __init__(
@@ -37,6 +37,8 @@ class BeltTracker:
         self.duplicates = 0  # same timestamp again (the driver had no new sample)
         self.late = 0  # older than the newest sample: refused
         self.samples = 0
+        self.refit_ns = 8_000_000
+        self._fit_t = 0
 
     # ---------------------------------------------------------------- input
     def update(self, t_ns: int, count: float) -> bool:
@@ -56,13 +58,18 @@ class BeltTracker:
         if self._n < self._cap:
             self._n += 1
         self.samples += 1
-        self._fit_velocity()
+        # the slope changes slowly (a belt's inertia): refit every few ms of samples, not at
+        # every one (an encoder read each 2 ms scan made the fit a tenth of the scan)
+        if t_ns - self._fit_t >= self.refit_ns or self._n <= 2:
+            self._fit_t = t_ns
+            self._fit_velocity()
         return True
 
     def reset(self) -> None:
         self._n = 0
         self._head = 0
         self._v_cps = 0.0
+        self._fit_t = 0
 
     def _fit_velocity(self) -> None:
         # Least squares slope over the samples within the window of the newest one; at least

@@ -88,7 +88,7 @@ class TargetTable:
 
     __slots__ = (
         "params", "map", "_targets", "_next_id", "_gone", "seen", "merged", "dropped_full",
-        "passed", "_r2", "version",
+        "passed", "_r2", "version", "_adds", "_exit_key", "_max_bx0",
     )
 
     def __init__(self, params: TrackParams, belt_map: BeltMap) -> None:
@@ -106,6 +106,11 @@ class TargetTable:
         # confirmed, assigned or released; a merge that moved it or changed its label), not by
         # merges that only add a hit: the planner re-plans on a change, not every scan
         self.version = 0
+        # the most downstream target's bx0, kept while the table is unchanged: a scan in which
+        # nothing reaches the line costs one comparison, whatever the table holds
+        self._adds = 0  # calls of add_detections (a merge may move a target without a version)
+        self._exit_key: tuple[int, int] = (-1, -1)
+        self._max_bx0 = 0.0
 
     # ---------------------------------------------------------------- access
     def __len__(self) -> int:
@@ -134,6 +139,7 @@ class TargetTable:
         self, detections: Iterable[Detection], belt: BeltTracker, now_ns: int
     ) -> int:
         """Place new detections on the belt; returns how many new targets were created."""
+        self._adds += 1
         created = 0
         m = self.map
         theta = m.frame.theta
@@ -232,6 +238,12 @@ class TargetTable:
         """Expire targets past the downstream line (call once per scan)."""
         s_now = belt.position_at(now_ns)
         limit = self.params.downstream_mm - s_now
+        key = (self.version, self._adds)
+        if key != self._exit_key:
+            self._exit_key = key
+            self._max_bx0 = max((t.bx0 for t in self._targets.values()), default=-math.inf)
+        if self._max_bx0 <= limit:
+            return  # nothing has reached the downstream line (the grace only adds to it)
         grace = limit + self.params.assigned_grace_mm
         gone: list[Target] | None = None
         for t in self._targets.values():
