@@ -15,8 +15,8 @@ import gc
 import os
 import threading
 import time
-from dataclasses import dataclass
-from typing import Callable
+from dataclasses import dataclass, replace
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -25,6 +25,16 @@ from cell.core.image import InputImage, OutputImage
 ReadFn = Callable[[], InputImage]
 StepFn = Callable[[InputImage, int], OutputImage]
 WriteFn = Callable[[OutputImage], None]
+
+
+class Probe(Protocol):
+    """Optional diagnostics around each scan (``cell.engine.lateness.LatenessProbe``)."""
+
+    def start(self) -> None: ...
+
+    def scan_started(self, lateness_ns: int, previous_overran: bool) -> None: ...
+
+    def end_of_scan(self) -> None: ...
 
 _PR_SET_TIMERSLACK = 29
 _SPIN_NS = 120_000  # spin this close to the deadline instead of trusting the sleep
@@ -52,6 +62,7 @@ class ScanStatistics:
     # periods; 50 separate late scans point at the step or the load instead)
     overrun_events: int = 0
     longest_stall_ms: float = 0.0
+    spin_us: float = 0.0  # how long the engine spins before each deadline now (it adapts)
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -61,7 +72,7 @@ class ScanStatistics:
                             "p999": self.lateness_us.p999, "max": self.lateness_us.max},
             "scan_us": {"p50": self.scan_us.p50, "p99": self.scan_us.p99, "max": self.scan_us.max},
             "watchdog_trips": self.watchdog_trips, "overrun_events": self.overrun_events,
-            "longest_stall_ms": self.longest_stall_ms,
+            "longest_stall_ms": self.longest_stall_ms, "spin_us": self.spin_us,
         }
 
 
@@ -163,20 +174,52 @@ def set_timer_slack(ns: int = 1000) -> bool:
         return False
 
 
-def apply_realtime(priority: int, cpus: tuple[int, ...]) -> list[str]:
-    """Best-effort SCHED_FIFO and CPU affinity; returns log lines for what was refused."""
+def apply_realtime(priority: int, cpus: tuple[int, ...], tid: int = 0) -> list[str]:
+    """Best-effort SCHED_FIFO and CPU affinity for one thread (0: the calling one); returns log
+    lines for what was refused.  Linux applies both per thread, so the scan can have them and
+    the threads started before it keep theirs."""
     notes: list[str] = []
     if cpus:
         try:
-            os.sched_setaffinity(0, set(cpus))
+            os.sched_setaffinity(tid, set(cpus))
         except (OSError, ValueError) as exc:
             notes.append(f"CPU affinity {list(cpus)} refused: {exc}")
     if priority > 0:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         except (OSError, AttributeError) as exc:
             notes.append(f"real-time priority {priority} refused: {exc} (needs CAP_SYS_NICE or LimitRTPRIO)")
     return notes
+
+
+def apply_nice(nice: int, tid: int = 0) -> list[str]:
+    """A thread's nice value (Linux keeps one per thread); a log line if refused (a value
+    below 0 needs CAP_SYS_NICE, or the unit's ``Nice=``/``LimitNICE=``)."""
+    try:
+        if os.getpriority(os.PRIO_PROCESS, tid) != nice:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        return []
+    except OSError as exc:
+        return [f"nice {nice} refused: {exc} (needs CAP_SYS_NICE or LimitNICE)"]
+
+
+def normal_priority(tid: int = 0) -> None:
+    """Back to SCHED_OTHER (a helper thread started by a real-time one inherits its policy)."""
+    try:
+        os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+
+
+def describe_priority(tid: int = 0) -> str:
+    """``fifo 50`` or ``other nice 0``: what a thread got, for the log."""
+    try:
+        pol = os.sched_getscheduler(tid)
+        if pol in (os.SCHED_FIFO, os.SCHED_RR):
+            return f"{'fifo' if pol == os.SCHED_FIFO else 'rr'} {os.sched_getparam(tid).sched_priority}"
+        return f"other nice {os.getpriority(os.PRIO_PROCESS, tid)}"
+    except (OSError, AttributeError):
+        return "unknown"
 
 
 class ScanEngine:
@@ -186,7 +229,8 @@ class ScanEngine:
                  window: int = 5000, watchdog_ns: int = 100_000_000,
                  on_stall: Callable[[], None] | None = None,
                  slack: Callable[[int], None] | None = None, gc_slack_ns: int = 1_000_000,
-                 clock: Callable[[], int] = time.monotonic_ns):
+                 clock: Callable[[], int] = time.monotonic_ns, probe: Probe | None = None,
+                 spin_ns: int = _SPIN_NS, spin_max_ns: int = 0):
         self.period_ns = period_ns
         self.read = read
         self.step = step
@@ -196,9 +240,19 @@ class ScanEngine:
         self.watchdog = Watchdog(watchdog_ns, on_stall or (lambda: None), clock)
         self.slack = slack  # called after each scan with the ns left to the next deadline
         self.gc_slack_ns = gc_slack_ns
+        self.probe = probe
+        self.spin_ns = spin_ns
+        # spin_max_ns > 0: the spin adapts to this host, as long as its sleeps overshoot (p99
+        # of the last 512, plus a quarter), between spin_ns and spin_max_ns.  A virtual CPU left
+        # idle may wake a millisecond late; one that spins is already running at the deadline.
+        self.spin_min_ns = spin_ns
+        self.spin_max_ns = spin_max_ns
+        self._overshoot = np.zeros(512, dtype=np.int64)
+        self._n_over = 0
         self._stop = threading.Event()
         self.running = False
         self.last_scan_end_ns = 0
+        self.next_deadline_ns = 0  # of the scan after the one that just ran (for the slack hook)
 
     def request_stop(self) -> None:
         self._stop.set()
@@ -214,7 +268,11 @@ class ScanEngine:
         gc.freeze()  # everything built at start-up is immortal for the collector
         gc.disable()  # generation 0 only in slack, below
         self.watchdog.start()
+        probe = self.probe
+        if probe is not None:
+            probe.start()
         self.running = True
+        busy_until = 0  # when the scan thread's own work (scan, collection, slack hooks) ended
         start = clock()
         deadline = start + period
         end = start + duration_ns if duration_ns else None
@@ -223,6 +281,8 @@ class ScanEngine:
                 woke = self._wait_until(deadline)
                 t0 = clock()
                 lateness = t0 - deadline
+                if probe is not None:
+                    probe.scan_started(lateness, busy_until > deadline)
                 if lateness >= period:  # missed whole periods: skip them, count them
                     missed = lateness // period
                     stats.overruns += int(missed)
@@ -239,11 +299,15 @@ class ScanEngine:
                 stats.add(lateness, t1 - t0, deadline - woke if woke < deadline else 0)
                 self.last_scan_end_ns = t1
                 deadline += period
+                self.next_deadline_ns = deadline
                 left = deadline - clock()
                 if left > self.gc_slack_ns:
                     gc.collect(0)
                 if self.slack is not None:
                     self.slack(deadline - clock())
+                if probe is not None:
+                    busy_until = clock()
+                    probe.end_of_scan()
                 if (max_cycles is not None and stats.n >= max_cycles) or (end is not None and t1 >= end):
                     break
         finally:
@@ -251,15 +315,31 @@ class ScanEngine:
             self.watchdog.stop()
             gc.enable()
             gc.unfreeze()
-        return stats.snapshot()
+        return self.snapshot()
+
+    def snapshot(self) -> ScanStatistics:
+        """The statistics so far (any thread) with the spin in use."""
+        return replace(self.stats.snapshot(), spin_us=self.spin_ns / 1e3)
 
     def _wait_until(self, deadline: int) -> int:
         """Sleep until shortly before ``deadline``, then spin; returns when the sleep ended."""
-        clock = self.clock
+        clock, spin = self.clock, self.spin_ns
         left = deadline - clock()
-        if left > _SPIN_NS:
-            time.sleep((left - _SPIN_NS) / 1e9)
-        woke = clock()
+        if left > spin:
+            time.sleep((left - spin) / 1e9)
+            woke = clock()
+            if self.spin_max_ns:
+                self._note_overshoot(woke - (deadline - spin))
+        else:
+            woke = clock()
         while clock() < deadline:
             pass
         return woke
+
+    def _note_overshoot(self, ns: int) -> None:
+        a = self._overshoot
+        a[self._n_over % len(a)] = ns
+        self._n_over += 1
+        if self._n_over % len(a) == 0:
+            want = int(np.percentile(a, 99) * 1.25)
+            self.spin_ns = min(max(want, self.spin_min_ns), self.spin_max_ns)

@@ -15,7 +15,7 @@ from typing import Any
 
 from cell.config.loader import Config
 from cell.control.controller import Controller
-from cell.core.image import Command, CommandKind, Detection, Health, InputImage, OutputImage, VisionIn
+from cell.core.image import Command, CommandKind, Detection, Health, InputImage, OutputImage, PlanOffer, VisionIn
 from cell.engine.live import BeltSpeedMeter, vision_parts
 from cell.sim.lockstep_world import LockstepPlant
 from cell.sim.plant_io import PlantImages
@@ -99,7 +99,8 @@ class LockstepCell:
         self.cfg = sim_config(cfg, scenario, policy)
         self.scenario = scenario
         self.sim = LockstepPlant.build(scenario, seed=seed, render=True, start_belt=False)
-        self.ctl = Controller(self.cfg, TrackingPlanner(self.cfg, calibration.result), calibrated=True)
+        # planning as the live cell does it: the search after each scan, its offer the next input
+        self.ctl = Controller(self.cfg, TrackingPlanner(self.cfg, calibration.result, deferred=True), calibrated=True)
         self.images = PlantImages(self.sim, self.cfg)
         self.link = self.images.link
         self.vision = InlineVision(self.cfg, calibration, detector, processing_ms)
@@ -108,6 +109,7 @@ class LockstepCell:
         self.scans = 0
         self.keep_events = keep_events
         self.events: list = []
+        self._offer: PlanOffer | None = None
 
     def read(self, now: int) -> InputImage:
         inp = self.images.read(now)
@@ -132,8 +134,11 @@ class LockstepCell:
             if first:
                 inp = replace(inp, commands=(Command(CommandKind.START),))
                 first = False
+            if self._offer is not None:
+                inp = replace(inp, plan=self._offer)
             out = self.ctl.step(inp, self.now)
             self.write(out, self.now)
+            self._offer = self.ctl.propose(inp.robot, self.now + self.period)
             if on_events is not None and out.events:
                 on_events(out.events)
             self.scans += 1

@@ -17,15 +17,21 @@ from typing import Callable
 
 from cell.config.loader import Config, load_config
 from cell.control.controller import Controller, Planner
-from cell.cycle import ScanEngine, apply_realtime
+from cell.cycle import ScanEngine
 from cell.core.image import Command, CommandKind, InputImage, OutputImage
+from cell.engine.lateness import LatenessProbe, why_lines
+from cell.engine.priorities import apply_priorities
+from cell.engine.slackplan import SlackPlanner
 from cell.sim.plant_io import RealTimePlant
 
 
-def _burn(stop: "mp.synchronize.Event") -> None:  # type: ignore[name-defined]
-    """A CPU-bound stand-in for the vision worker: image-sized numpy work, no sleeping."""
+def _burn(stop: "mp.synchronize.Event", nice: int = 0) -> None:  # type: ignore[name-defined]
+    """A CPU-bound stand-in for the vision worker (at its nice value): image-sized numpy work,
+    no sleeping."""
     import numpy as np
 
+    if nice:
+        os.nice(nice)
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 255, (600, 800, 3), dtype=np.uint8)
     while not stop.is_set():
@@ -41,7 +47,8 @@ def make_planner(cfg: Config, n_targets: int) -> Planner:
 
 
 def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt: int = 0,
-                   cpus: tuple[int, ...] = (), targets: int = 50, empty: bool = False) -> dict[str, object]:
+                   cpus: tuple[int, ...] = (), targets: int = 50, empty: bool = False,
+                   why: bool = False) -> dict[str, object]:
     """``empty``: the engine with a step that does nothing — the host's own floor (what its
     scheduler and hypervisor alone cost in lateness and overruns)."""
     planner = make_planner(cfg, targets)
@@ -54,7 +61,7 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
     def read() -> InputImage:
         if empty:
             return idle_in
-        inp = plant.read()
+        inp = planning.take(plant.read()) if planning is not None else plant.read()
         dets = feed(inp.encoder.t_ns)
         if dets:
             inp = replace(inp, detections=dets)
@@ -68,20 +75,46 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
             plant.write(out)
 
     step = (lambda inp, now: idle_out) if empty else ctl.step
+    last_in = [InputImage()]
+
+    def stepped(inp: InputImage, now: int) -> OutputImage:
+        last_in[0] = inp
+        return ctl.step(inp, now)
 
     ctx = mp.get_context("spawn")
     stop = ctx.Event()
     worker = None
     if load:
-        worker = ctx.Process(target=_burn, args=(stop,), daemon=True)
+        worker = ctx.Process(target=_burn, args=(stop, cfg.vision.nice), daemon=True)
         worker.start()
         time.sleep(0.5)
-    notes = apply_realtime(rt, cpus)
-    engine = ScanEngine(int(period_ms * 1e6), read, step, write, window=max(1000, int(seconds * 1000 / period_ms)),
+    # the planner's search in the slack after each scan, as the live cell does it; the
+    # simulator's work (the drivers' stand-in) after it
+    planning = None if empty else SlackPlanner(ctl.propose, lambda: last_in[0].robot,
+                                               lambda: engine.next_deadline_ns)
+
+    def slack(left: int) -> None:
+        if planning is not None:
+            planning.hook(left)
+        plant.service()
+
+    # the cell's own priorities (timing:), with --rt and --cpu in place of rt_priority and
+    # cpu_affinity; no bus loops here (the plant is in process)
+    got = apply_priorities(replace(cfg.timing, rt_priority=rt, io_rt_priority=0, cpu_affinity=cpus), ())
+    notes = got["refused"]
+    probe = LatenessProbe(watch={"vision stand-in": worker.pid} if worker is not None and worker.pid else {}) \
+        if why else None
+    engine = ScanEngine(int(period_ms * 1e6), read, step if empty else stepped, write,
+                        window=max(1000, int(seconds * 1000 / period_ms)),
                         watchdog_ns=cfg.timing.watchdog_ms * 1_000_000, gc_slack_ns=int(cfg.timing.gc_slack_ms * 1e6),
-                        slack=None if empty else lambda _left: plant.service())
+                        slack=None if empty else slack, probe=probe, spin_ns=int(cfg.timing.spin_us * 1e3),
+                                 spin_max_ns=int(cfg.timing.spin_max_us * 1e3))
+    why = None
     try:
         stats = engine.run(duration_ns=int(seconds * 1e9))
+        if probe is not None:  # before the stand-in stops: its CPU time is read from its tasks
+            why = probe.report().as_dict()
+            probe.close()
     finally:
         stop.set()
         if worker is not None:
@@ -91,18 +124,22 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
     d = stats.as_dict()
     d.update({"load": load, "targets": planner.target_count(), "state": ctl.cell.state,
               "picks": ctl.picks_ok + ctl.picks_failed, "rt_priority": rt if not notes else 0,
+              "priority": got["scan"], "gil_switch_us": cfg.timing.gil_switch_us,
               "notes": notes, "host": f"{platform.node()} {os.cpu_count()} cores {platform.machine()}",
-              "planner": "none (empty step)" if empty else type(planner).__name__})
+              "planner": "none (empty step)" if empty else type(planner).__name__,
+              "planning": planning.summary() if planning is not None else None})
+    if why is not None:
+        d["why"] = why
     return d
 
 
 def run_with_floor(cfg: Config, period_ms: float, seconds: float, load: bool, rt: int = 0,
-                   cpus: tuple[int, ...] = (), targets: int = 50) -> dict[str, object]:
+                   cpus: tuple[int, ...] = (), targets: int = 50, why: bool = False) -> dict[str, object]:
     """The host's floor (the empty step) and the cell's step, back to back under the same load,
     so a figure is always read against what the host alone did in the same minute: half the
     time each, the floor first."""
-    floor = run_scan_bench(cfg, period_ms, seconds / 2.0, load, rt, cpus, targets, empty=True)
-    cell = run_scan_bench(cfg, period_ms, seconds / 2.0, load, rt, cpus, targets)
+    floor = run_scan_bench(cfg, period_ms, seconds / 2.0, load, rt, cpus, targets, empty=True, why=why)
+    cell = run_scan_bench(cfg, period_ms, seconds / 2.0, load, rt, cpus, targets, why=why)
     f_rate, c_rate = float(floor["overrun_rate"]), float(cell["overrun_rate"])  # type: ignore[arg-type]
     return {"cell": cell, "floor": floor,
             # the cell's overrun rate against the host's own (inf: the floor had none, the cell some)
@@ -114,26 +151,35 @@ def _print(d: dict[str, object], title: str) -> None:
     la, sc = d["lateness_us"], d["scan_us"]  # type: ignore[index]
     print(f"{title} on {d['host']} ({'with' if d['load'] else 'without'} load, {d['targets']} targets, "
           f"{d['planner']}, state {d['state']})")
-    print(f"  period        {d['period_ms']:.3f} ms   cycles {d['cycles']}")
+    print(f"  period        {d['period_ms']:.3f} ms   cycles {d['cycles']}   scan thread {d['priority']}, "
+          f"spin {d['spin_us']:.0f} µs, lock switch {d['gil_switch_us']:g} µs")
     print(f"  lateness  µs  p50 {la['p50']:8.1f}  p99 {la['p99']:8.1f}  p99.9 {la['p999']:8.1f}  max {la['max']:8.1f}")
     print(f"  scan      µs  p50 {sc['p50']:8.1f}  p99 {sc['p99']:8.1f}  max {sc['max']:8.1f}")
     print(f"  overruns      {d['overruns']}  (rate {d['overrun_rate']:.2e}; in {d['overrun_events']} stalls, "
           f"the longest {d['longest_stall_ms']:.1f} ms)")
+    pl = d.get("planning")
+    if pl and pl.get("searches"):  # type: ignore[union-attr]
+        print(f"  planning  µs  p50 {pl['p50_us']:8.1f}  p99 {pl['p99_us']:8.1f}  max {pl['max_us']:8.1f}  "  # type: ignore[index]
+              f"({pl['searches']} searches in the slack after a scan, {pl['skipped']} put off to the next)")  # type: ignore[index]
     for n in d["notes"]:  # type: ignore[attr-defined]
         print(f"  note: {n}")
+    if "why" in d:
+        for line in why_lines(d["why"]):  # type: ignore[arg-type]
+            print(f"  {line}")
 
 
 def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     cpus = tuple(args.cpu or ())
     if args.empty or args.no_floor:
-        d = run_scan_bench(cfg, args.period_ms, args.seconds, args.load, args.rt, cpus, args.targets, args.empty)
+        d = run_scan_bench(cfg, args.period_ms, args.seconds, args.load, args.rt, cpus, args.targets, args.empty,
+                           args.why)
         if args.json:
             print(json.dumps(d))
         else:
             _print(d, "host floor (empty step)" if args.empty else "scan benchmark")
         return 0
-    both = run_with_floor(cfg, args.period_ms, args.seconds, args.load, args.rt, cpus, args.targets)
+    both = run_with_floor(cfg, args.period_ms, args.seconds, args.load, args.rt, cpus, args.targets, args.why)
     if args.json:
         print(json.dumps(both))
         return 0
@@ -157,5 +203,7 @@ def register_bench(bench: argparse._SubParsersAction) -> None:
                    help="only a step that does nothing: the host's own lateness and overruns")
     p.add_argument("--no-floor", action="store_true",
                    help="only the cell's step (by default the host's floor runs first, half the time each)")
+    p.add_argument("--why", action="store_true",
+                   help="put each late scan down to its cause (step, cpu, gil, host) from the kernel's accounting")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=main)

@@ -180,7 +180,7 @@ class FeedPlanner:
 
         frame = replace(nominal_frame(), Ke=1.0 / cfg.belt.counts_per_mm,
                         L1=cfg.lines.upstream_mm, L2=cfg.lines.downstream_mm)
-        self.inner = TrackingPlanner(cfg, frame, max_targets=max(64, 2 * n_targets))
+        self.inner = TrackingPlanner(cfg, frame, max_targets=max(64, 2 * n_targets), deferred=True)
         self.n = n_targets
         self.spacing = (frame.L1 + frame.L2) / n_targets
         self.labels = sorted({lab for r in cfg.recipes if r.enabled for lab in r.labels}) \
@@ -190,6 +190,8 @@ class FeedPlanner:
         self._frame = frame
         self.observe = self.inner.observe
         self.next_job = self.inner.next_job
+        self.propose = self.inner.propose
+        self.deferred = self.inner.deferred
         self.finished = self.inner.finished
         self.set_recipes = self.inner.set_recipes
         self.target_count = self.inner.target_count

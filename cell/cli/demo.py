@@ -64,7 +64,7 @@ def _calibration(cfg: Config, scenario: Any, recalibrate: bool, log: Any) -> Non
 
 
 def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None = None,
-             recalibrate: bool = False, var: Path = Path("var")) -> dict[str, Any]:
+             recalibrate: bool = False, var: Path = Path("var"), why: bool = False) -> dict[str, Any]:
     from cell.bench.lockstep import sim_config
     from cell.sim.scenario import load_scenario
     from cell.engine.live import build_live
@@ -90,8 +90,18 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
         # wait for the devices and the vision worker before starting (READY, as the service does)
         rt.io.wait_ready(30.0)
         floor = _host_floor(cfg)
+        probe = None
+        if why:
+            from cell.engine.lateness import LatenessProbe
+
+            watch = {"simulator": proc.pid}
+            vpid = getattr(rt.io, "vision", None) and rt.io.vision.pid
+            if vpid:
+                watch["vision worker"] = vpid
+            probe = rt.engine.probe = LatenessProbe(watch=watch)
         rt.submit(CommandKind.START)
         stats = rt.run(duration_s=seconds, install_signals=True)
+        why_report = probe.report().as_dict() if probe is not None else None
         writer.close()
         status = cell_status(rt).as_dict()
     finally:
@@ -112,7 +122,7 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
             "self_reported": {"ok": status["picks_ok"], "picks": own,
                               "success_rate": status["picks_ok"] / own if own else math.nan},
             "state": status["state"], "fault": status["fault"], "scan": stats.as_dict(),
-            "host_floor": floor, "truth_log": str(truth_path)}
+            "host_floor": floor, "truth_log": str(truth_path), "why": why_report}
 
 
 def _host_floor(cfg: Config, seconds: float = 5.0) -> dict[str, Any]:
@@ -129,9 +139,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from cell.core.log import setup_logging
 
     setup_logging(args.log_level)
-    sys.setswitchinterval(0.0005)
     cfg = load_config(args.config)
-    d = run_demo(cfg, args.scenario, args.seconds, args.seed, args.recalibrate)
+    d = run_demo(cfg, args.scenario, args.seconds, args.seed, args.recalibrate, why=args.why)
     if args.json:
         print(json.dumps(d, default=str))
         return 0
@@ -147,6 +156,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     host = fl["overrun_rate"] * sc["cycles"]
     print(f"  host floor ({fl['seconds']:g} s, empty step, just before): lateness p99 {fla['p99']:.0f} µs, overrun rate "
           f"{fl['overrun_rate']:.1e}: about {host:.0f} of the {sc['overruns']} overruns are the host's own")
+    if d["why"] is not None:
+        from cell.engine.lateness import why_lines
+
+        for line in why_lines(d["why"]):
+            print(f"  {line}")
     print(f"  final state {d['state']}")
     return 0
 
@@ -158,6 +172,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=120.0)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--recalibrate", action="store_true", help="calibrate again even if a valid file exists")
+    p.add_argument("--why", action="store_true",
+                   help="put each late scan down to its cause (step, cpu, gil, host) and show who used the CPU")
     p.add_argument("--json", action="store_true")
     p.add_argument("--log-level", default="warning")
     p.set_defaults(func=cmd_demo)

@@ -76,7 +76,6 @@ def cmd_run(args: argparse.Namespace) -> int:
                              header={"config": cfg, "calibration": None, "synthetic": True})
             rt.add_slack_hook(lambda _left: plant.service())  # the simulator's work beside the scan
     # a 5 ms GIL switch interval would let a busy API or driver thread delay a scan
-    sys.setswitchinterval(0.0005)
     writer = _stats_writer(cfg, rt)
     ops = None
     if not args.no_api:

@@ -12,6 +12,12 @@ class Timing:
     watchdog_ms: float = 100.0  # a scan longer than this is a stall → fault
     stats_window: int = 5000  # scans in the rolling statistics
     rt_priority: int = 0  # SCHED_FIFO priority, 0 = off
+    io_rt_priority: int = 0  # SCHED_FIFO of the bus loops and the robot driver (0 = off)
+    scan_nice: int = -10  # without rt_priority: the scan thread's nice value (needs CAP_SYS_NICE)
+    io_nice: int = -5  # likewise for the bus loops and the robot driver
+    gil_switch_us: float = 100.0  # a thread holding the interpreter lock yields it this soon
+    spin_us: float = 120.0  # the scan thread spins (does not sleep) at least this long before a deadline
+    spin_max_us: float = 1200.0  # ... and up to this long while its sleeps overshoot (0: fixed spin)
     cpu_affinity: tuple[int, ...] = ()
     gc_slack_ms: float = 1.0  # collect generation 0 only when this much slack is left
     shutdown_ms: float = 2000.0  # SIGTERM → safe outputs → exit within this
@@ -21,10 +27,19 @@ class Timing:
 def load(top: Section) -> Timing:
     s = top.getsection("timing", required=False)
     t = Timing(
-        scan_period_ms=s.getfloat("scan_period_ms", 2.0, minval=0.5, maxval=100.0, unit="ms"),
+        scan_period_ms=(period := s.getfloat("scan_period_ms", 2.0, minval=0.5, maxval=100.0, unit="ms")),
         watchdog_ms=s.getfloat("watchdog_ms", 100.0, minval=5.0, maxval=10000.0, unit="ms"),
         stats_window=s.getint("stats_window", 5000, minval=10, maxval=1_000_000),
-        rt_priority=s.getint("rt_priority", 0, minval=0, maxval=99),
+        rt_priority=(rt := s.getint("rt_priority", 0, minval=0, maxval=99)),
+        # just below the scan: a bus loop holding the interpreter lock is never preempted by
+        # the vision worker while the scan waits for that lock
+        io_rt_priority=s.getint("io_rt_priority", max(rt - 1, 0), minval=0, maxval=99),
+        scan_nice=s.getint("scan_nice", -10, minval=-20, maxval=19),
+        io_nice=s.getint("io_nice", -5, minval=-20, maxval=19),
+        gil_switch_us=s.getfloat("gil_switch_us", 100.0, minval=20.0, maxval=5000.0, unit="µs"),
+        spin_us=s.getfloat("spin_us", 120.0, minval=0.0, maxval=100000.0, unit="µs"),
+        spin_max_us=s.getfloat("spin_max_us", min(1200.0, 0.6 * period * 1e3), minval=0.0, maxval=100000.0,
+                               unit="µs"),
         cpu_affinity=s.getlist("cpu_affinity", (), of=int),
         gc_slack_ms=s.getfloat("gc_slack_ms", 1.0, minval=0.0, maxval=100.0, unit="ms"),
         shutdown_ms=s.getfloat("shutdown_ms", 2000.0, minval=100.0, maxval=60000.0, unit="ms"),
@@ -32,5 +47,12 @@ def load(top: Section) -> Timing:
     )
     if t.watchdog_ms <= t.scan_period_ms:
         s.error("watchdog_ms", "must be longer than scan_period_ms")
+    if t.io_rt_priority > 0 and t.rt_priority and t.io_rt_priority >= t.rt_priority:
+        s.error("io_rt_priority", f"must be below rt_priority ({t.rt_priority}): the scan comes first")
+    if t.spin_us >= t.scan_period_ms * 1e3:
+        s.error("spin_us", f"must be shorter than the scan period ({t.scan_period_ms:g} ms)")
+    if t.spin_max_us and not t.spin_us <= t.spin_max_us <= 0.8 * t.scan_period_ms * 1e3:
+        s.error("spin_max_us", f"must be between spin_us ({t.spin_us:g}) and 80 % of the scan period "
+                               f"({0.8 * t.scan_period_ms * 1e3:g} µs), or 0 for a fixed spin")
     s.finish()
     return t

@@ -15,6 +15,7 @@ class Vision:
     min_confidence: float
     on_down: str  # pause | fault
     restart_backoff_ms: float
+    nice: int = 10  # the worker's nice value: the scan and the bus loops have the CPU first
 
 
 def load(top: Section) -> Vision:
@@ -25,7 +26,8 @@ def load(top: Section) -> Vision:
                threads=s.getint("threads", 1, minval=1, maxval=16),
                min_confidence=s.getfloat("min_confidence", 0.5, minval=0.0, maxval=1.0),
                on_down=s.getchoice("on_down", ("pause", "fault"), "pause"),
-               restart_backoff_ms=s.getfloat("restart_backoff_ms", 500.0, minval=10.0, maxval=60000.0, unit="ms"))
+               restart_backoff_ms=s.getfloat("restart_backoff_ms", 500.0, minval=10.0, maxval=60000.0, unit="ms"),
+               nice=s.getint("nice", 10, minval=0, maxval=19))
     if v.detector == "onnx" and not v.model:
         s.error("model", "an ONNX model file is required when detector is onnx")
     s.finish()

@@ -15,7 +15,8 @@ from cell.config.loader import CameraSpec, Config, Recipe, RobotSpec
 from cell.fsm.cell_machine import CellMachine, CellState, FaultReason
 from cell.fsm.pick_machine import PickJob, PickMachine, PickOutcome, PickTuning, outcome_event
 from cell.core.image import (JOG_VALUES, Command, CommandKind, ConveyorOut, Event, GripperMode, GripperOut, Health,
-                             InputImage, JogAction, Lamps, OutputImage, RobotCommand, RobotOp)
+                             InputImage, JogAction, Lamps, OutputImage, PlanOffer, RobotCommand, RobotIn,
+                             RobotOp)
 
 
 class Planner(Protocol):
@@ -85,6 +86,7 @@ class Controller:
         self._frame_stale_ns = None if cam is None else int(cam.stale_ms * 1e6)
         self.seq = 0
         self.belt = ConveyorOut()
+        self._last_out = OutputImage()
         self.jog_gripper = GripperOut(GripperMode.IDLE, cfg.tools.max_opening_mm, 0.0)
         self.jog_valve = False
         self.calib = CalibrationSession()
@@ -97,6 +99,16 @@ class Controller:
         self.last_outcomes: list[PickOutcome] = []
         self.pending_jogs: list[PendingJog] = []
         planner.set_recipes(self.recipes)
+
+    # -- planning outside the scan ----------------------------------------------------------
+    def propose(self, robot: RobotIn, at_ns: int) -> PlanOffer | None:
+        """The planner's search for the next pick, for the scan at ``at_ns`` (the runtime calls
+        it in the scan thread's slack, after a scan): its offer is that scan's ``inp.plan``.
+        Only while a pick may start; reads the controller, changes only the planner's gate."""
+        if self.cell.current is not CellState.RUN or self.pick.busy or self.pause_requested:
+            return None
+        propose = getattr(self.planner, "propose", None)  # a planner that plans in the step has none
+        return propose(robot, at_ns) if propose is not None else None
 
     # -- the scan's logic ---------------------------------------------------------------------
     def step(self, inp: InputImage, now_ns: int) -> OutputImage:
@@ -295,7 +307,8 @@ class Controller:
     # -- run ---------------------------------------------------------------------------------
     def _run(self, inp: InputImage, now: int, events: list[Event], robot: list[RobotCommand]) -> None:
         b = self.cfg.belt
-        self.belt = ConveyorOut(True, b.forward, b.speed_pct)
+        if not (self.belt.run and self.belt.forward == b.forward and self.belt.speed_pct == b.speed_pct):
+            self.belt = ConveyorOut(True, b.forward, b.speed_pct)
         if not self.pick.busy:
             if self.pause_requested:
                 self.cell.fire("stop")
@@ -452,10 +465,19 @@ class Controller:
             gripper, valve = GripperOut(GripperMode.OPEN, self.cfg.tools.max_opening_mm, 0.0), False
         else:
             gripper, valve = self.jog_gripper, self.jog_valve
-        lamps = Lamps(green=state is CellState.RUN, amber=state not in (CellState.RUN, CellState.FAULT),
-                      red=state is CellState.FAULT)
-        return OutputImage(robot=robot, gripper=gripper, valve_on=valve, conveyor=self.belt, lamps=lamps,
-                           events=events)
+        lamps = _LAMPS[state]
+        last = self._last_out
+        # most scans change nothing: the same image again (building one is a tenth of a scan)
+        if not robot and not events and not last.robot and not last.events and last.valve_on == valve \
+                and last.lamps is lamps and last.gripper == gripper and last.conveyor == self.belt:
+            return last
+        self._last_out = OutputImage(robot=robot, gripper=gripper, valve_on=valve, conveyor=self.belt, lamps=lamps,
+                                     events=events)
+        return self._last_out
+
+
+_LAMPS = {s: Lamps(green=s is CellState.RUN, amber=s not in (CellState.RUN, CellState.FAULT), red=s is CellState.FAULT)
+          for s in CellState}
 
 
 def _estop(inp: InputImage) -> bool:

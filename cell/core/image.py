@@ -182,6 +182,20 @@ class Command:
 
 
 @dataclass(frozen=True, slots=True)
+class PlanOffer:
+    """A pick plan made outside the scan (in the scan thread's slack, after the scan before),
+    for the scan that starts at ``at_ns``: the step takes it as an input, so a recorded run
+    replays it and the step stays deterministic.  ``plan`` is the planner's own (None: nothing
+    to start yet); ``notes`` are what the planning found about targets, applied by the step:
+    (target id or -1, why, counted as a rejection); ``place``: the pose over the bin."""
+
+    at_ns: int
+    plan: Any = None
+    notes: tuple[tuple[int, str, bool], ...] = ()
+    place: Any = None
+
+
+@dataclass(frozen=True, slots=True)
 class InputImage:
     """One consistent snapshot of everything the cell knows at the start of a scan."""
 
@@ -195,6 +209,7 @@ class InputImage:
     detections: tuple[Detection, ...] = ()  # new since the last scan
     commands: tuple[Command, ...] = ()  # new since the last scan
     watchdog_trips: int = 0  # cumulative stalls seen by the scan engine's watchdog
+    plan: PlanOffer | None = None  # made since the last scan (planning out of the scan)
 
 
 class RobotOp(enum.Enum):

@@ -55,7 +55,7 @@ def build_vision(cfg: Config, calibration: Any, source_spec: str) -> Any:
                         detector_factory=functools.partial(make_detector, cfg.vision.detector,
                                                            cfg.vision.model, cfg.vision.labels,
                                                            cfg.vision.threads),
-                        pixel_to_plane=plane, filter=fcfg, threads=cfg.vision.threads)
+                        pixel_to_plane=plane, filter=fcfg, threads=cfg.vision.threads, nice=cfg.vision.nice)
     return VisionSupervisor(wcfg, SupervisorConfig())
 
 
@@ -152,6 +152,10 @@ class DriverPlant:
         if self.cfg.belt.on_stop == "stop":
             from cell.core.image import ConveyorOut
             d["conveyor"].apply(ConveyorOut())
+
+    def io_threads(self) -> tuple[Any, ...]:
+        """The bus loops and the robot driver's thread (for their priorities)."""
+        return tuple(th for th in (*self.modbus.threads(), self.robot.thread) if th is not None)
 
     def connected(self) -> bool:
         inp = self.read()

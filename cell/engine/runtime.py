@@ -21,10 +21,12 @@ from typing import Any, Callable, Protocol
 
 from cell.config.loader import Config
 from cell.control.controller import Controller
-from cell.cycle import ScanEngine, ScanStatistics, apply_realtime
+from cell.cycle import ScanEngine, ScanStatistics
+from cell.engine.priorities import apply_priorities, saved_priorities
 from cell.core.image import Command, CommandKind, Event, InputImage, JogRequest, OutputImage
 from cell.core.log import get_logger, log_event
 from cell.engine.record import Recorder
+from cell.engine.slackplan import SlackPlanner
 
 
 class PlantIO(Protocol):
@@ -93,9 +95,16 @@ class CellRuntime:
         self.engine = ScanEngine(cfg.period_ns, self._read, self._step, self._write,
                                  window=cfg.timing.stats_window, watchdog_ns=int(cfg.timing.watchdog_ms * 1e6),
                                  on_stall=self._on_stall, gc_slack_ns=int(cfg.timing.gc_slack_ms * 1e6),
-                                 slack=self._slack)
+                                 slack=self._slack, spin_ns=int(cfg.timing.spin_us * 1e3),
+                                 spin_max_ns=int(cfg.timing.spin_max_us * 1e3))
         self._inp: InputImage | None = None
         self._slack_hooks: list[Callable[[int], None]] = []
+        # the planner's search in the slack after each scan, when the planner plans that way
+        self.planning: SlackPlanner | None = None
+        if getattr(controller.planner, "deferred", False):
+            self.planning = SlackPlanner(controller.propose, lambda: self.inputs.robot,
+                                         lambda: self.engine.next_deadline_ns)
+            self._slack_hooks.append(self.planning.hook)
         self._deadline: threading.Timer | None = None  # armed by a stop signal (timing.shutdown_ms)
 
     # -- command inbox (any thread) ------------------------------------------------------------
@@ -108,6 +117,8 @@ class CellRuntime:
     # -- the scan ------------------------------------------------------------------------------
     def _read(self) -> InputImage:
         inp = self.io.read()
+        if self.planning is not None:
+            inp = self.planning.take(inp)
         cmds = []
         while self.inbox:
             cmds.append(self.inbox.popleft())
@@ -154,19 +165,26 @@ class CellRuntime:
         return self.engine.running and last > 0 and time.monotonic_ns() - last < self.cfg.timing.watchdog_ms * 1e6
 
     # -- life cycle ------------------------------------------------------------------------------
+    def _priorities(self) -> None:
+        io_threads = getattr(self.io, "io_threads", lambda: ())()
+        apply_priorities(self.cfg.timing, io_threads, self.log)
+
     def run(self, duration_s: float | None = None, install_signals: bool = True) -> ScanStatistics:
-        for note in apply_realtime(self.cfg.timing.rt_priority, self.cfg.timing.cpu_affinity):
-            self.log.warning("scan.realtime_refused", detail=note)
         if install_signals:
             signal.signal(signal.SIGTERM, lambda *_: self.stop_within_deadline())
             signal.signal(signal.SIGINT, lambda *_: self.stop_within_deadline())
-        self.sink.start()
+        self.sink.start()  # before the priorities: it writes files and must not inherit the scan's
+        restore = saved_priorities()
+        self._priorities()
         self.log.info("cell.start", period_ms=self.cfg.timing.scan_period_ms, config=self.cfg.file)
         stats: ScanStatistics | None = None
         try:
             stats = self.engine.run(duration_ns=int(duration_s * 1e9) if duration_s else None)
         finally:
-            self.shutdown()
+            try:
+                self.shutdown()
+            finally:
+                restore()
         assert stats is not None
         return stats
 

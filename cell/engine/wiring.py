@@ -19,7 +19,8 @@ def build_planner(cfg: Config, calibration: Any, *, synthetic_targets: int | Non
 
     result = getattr(calibration, "result", calibration)
     require_window_in_reach(cfg, result)  # a window the robot cannot reach would never be picked
-    return TrackingPlanner(cfg, result)
+    # the search for the next pick runs outside the step (cell.engine.slackplan)
+    return TrackingPlanner(cfg, result, deferred=True)
 
 
 def build_controller(cfg: Config, calibration: Any, synthetic: bool) -> Controller:

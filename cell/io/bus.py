@@ -87,6 +87,10 @@ class Bus:
         self._wake.set()
 
     @property
+    def thread(self) -> "threading.Thread | None":
+        return self._thread
+
+    @property
     def busy(self) -> bool:
         """Write jobs queued or running (a command sequence takes tens of ms)."""
         return bool(self._jobs) or self._running_job

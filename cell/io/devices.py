@@ -13,11 +13,13 @@ sample is older than the stale limit, else OK.
 """
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from typing import Callable, Generic, Iterable, Mapping, TypeVar
 
 from cell.config.buses import Bus as BusConfig
+from cell.config.devices.common import BUS_TURN_S
 from cell.config.devices import ConveyorSpec, DeviceSpec, EncoderSpec, ModbusDeviceSpec, SafetySpec, VacuumSpec
 from cell.core.image import (ConveyorIn, ConveyorOut, EncoderIn, GripperIn, GripperMode, GripperOut,
                              Health, SafetyIn, VacuumIn)
@@ -623,6 +625,10 @@ class ModbusIO:
             b.start()
         return self
 
+    def threads(self) -> tuple[threading.Thread, ...]:
+        """The running bus loops."""
+        return tuple(b.thread for b in self.buses if b.thread is not None)
+
     def busy(self) -> bool:
         """Outputs still on their way to the devices."""
         return any(b.busy and b.connected for b in self.buses)
@@ -639,12 +645,15 @@ def driven(devices: Iterable[DeviceSpec]) -> list[ModbusDeviceSpec]:
 
 def bus_specs(buses: Mapping[str, BusConfig], tcp_override: tuple[str, int] | None = None) -> dict[str, BusSpec]:
     """The link settings of each configured bus, by name; ``tcp_override`` sends every bus to one
-    Modbus TCP peer (the simulator) with a short timeout."""
+    Modbus TCP peer (the simulator) with a short timeout, at the pace of the reference RS485
+    line (a turn every 4 ms: polling the simulator faster only costs the cell CPU time and
+    interpreter-lock hand-offs that the real line would not)."""
     out = {}
     for name, b in buses.items():
         if tcp_override is not None:
             out[name] = BusSpec(driver="modbus_tcp", host=tcp_override[0], port=tcp_override[1],
-                                timeout_s=min(b.timeout_ms, 200.0) / 1e3, retries=b.retries)
+                                timeout_s=min(b.timeout_ms, 200.0) / 1e3, retries=b.retries,
+                                min_turn_s=BUS_TURN_S)
         elif b.driver == "modbus_tcp":
             out[name] = BusSpec(driver="modbus_tcp", host=b.host, port=b.port, timeout_s=b.timeout_ms / 1e3,
                                 retries=b.retries)

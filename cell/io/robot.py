@@ -198,6 +198,10 @@ class RobotDriver:
         self._conn: RobotConnection | None = None
 
     # ---- scan side -------------------------------------------------------------------
+    @property
+    def thread(self) -> threading.Thread | None:
+        return self._thread
+
     def start(self) -> None:
         if self._thread is not None:
             return

@@ -25,6 +25,7 @@ log for benchmarks at exit.
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from collections import deque
@@ -225,6 +226,9 @@ class LiveOptions:
     render_on_demand: bool = True  # render only while a frame client is connected (saves ~30 % CPU)
     truth_path: str = ""  # stream the truth log here as records arrive (survives a crash)
     threaded_render: bool = True  # draw frames on their own thread, off the real-time loop
+    # the renderer's thread at this nice value (Linux sets it per thread): a cell on the same
+    # host has the CPU first, while the device peers answer at normal priority
+    render_nice: int = 10
 
 
 class _Servers:
@@ -359,7 +363,8 @@ class ThreadedRenderer:
     frames equal inline ones up to the sensor noise.  When the thread is ``max_backlog`` frames
     behind (a starved CPU), new exposures are skipped rather than queued."""
 
-    def __init__(self, renderer: object, stats: FrameStats, max_backlog: int = 2, seed: int = 0):
+    def __init__(self, renderer: object, stats: FrameStats, max_backlog: int = 2, seed: int = 0,
+                 nice: int = 0):
         import queue
 
         import numpy as np
@@ -368,6 +373,7 @@ class ThreadedRenderer:
             renderer.rng = np.random.default_rng([int(seed), 0x5E4D])  # type: ignore[attr-defined]
         self.stats = stats
         self.max_backlog = max_backlog
+        self.nice = nice
         self._q: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._run, name="sim render", daemon=True)
         self._thread.start()
@@ -383,6 +389,11 @@ class ThreadedRenderer:
         return p
 
     def _run(self) -> None:
+        if self.nice:
+            try:
+                os.setpriority(os.PRIO_PROCESS, 0, self.nice)  # 0: this thread, on Linux
+            except OSError:
+                pass
         while True:
             job = self._q.get()
             if job is None:
@@ -427,7 +438,8 @@ class LiveSim:
         self._renderer: ThreadedRenderer | None = None
         self._pending: deque = deque()  # delivered frames whose image is still being drawn
         if self.world.camera is not None and self.opt.threaded_render:
-            self._renderer = ThreadedRenderer(self.world.camera.renderer, self.frame_stats, seed=self.world.seed)
+            self._renderer = ThreadedRenderer(self.world.camera.renderer, self.frame_stats, seed=self.world.seed,
+                                              nice=self.opt.render_nice)
             self.world.camera.renderer = self._renderer
         self._world_lock = threading.Lock()  # the loop steps the world; write_truth reads it
         self._truth_file = None

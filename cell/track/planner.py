@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 from cell.config.loader import RobotSpec
-from cell.core.image import Event, InputImage
+from cell.core.image import Event, InputImage, PlanOffer
 from cell.kin.fromconfig import workspace_from
 from cell.track.movetime import TrapezoidMoveTime
 from cell.track.params import (
@@ -19,6 +19,7 @@ from cell.track.params import (
                                )
 from cell.track.reach import FastWorkspace
 from cell.track.schedule import PickPlan, pick_job_kwargs
+from cell.track.targets import TargetState
 from cell.track.tracking import Tracking
 
 # results after which the object may still be on the belt, untouched: worth another try
@@ -51,7 +52,7 @@ def params_from_config(cfg: Any, frame: BeltFrame, **overrides: Any) -> TrackPar
 class TrackingPlanner:
     def __init__(self, cfg: Any, calibration: Any, *, policy: str | None = None,
                  tools: ToolGeometry | None = None, start_wait_s: float = 1.5,
-                 early_s: float = 0.08, replan_s: float = 0.05,
+                 early_s: float = 0.08, replan_s: float = 0.05, deferred: bool = False,
                  **param_overrides: Any) -> None:
         self.cfg = cfg
         frame = calibration if isinstance(calibration, BeltFrame) else \
@@ -76,6 +77,12 @@ class TrackingPlanner:
         self.replan_ns = int(replan_s * 1e9) if self.tracking.policy.name == "intercept" else 0
         self._replan_at_ns = 0
         self._replan_version = -1
+        # deferred: the plan is made by :meth:`propose` outside the scan and handed in as the
+        # input image's ``plan``; the step only checks and starts it (its cost no longer grows
+        # with the target count).  The reference policy plans on its own 30 ms ticks and stays
+        # inline (its ticks are read in the step).  An offer older than two scans is dropped.
+        self.deferred = deferred and self.tracking.policy.name == "intercept"
+        self.offer_ttl_ns = int(2 * cfg.timing.scan_period_ms * 1e6)
 
     # -- Planner protocol ----------------------------------------------------------------
     def observe(self, inp: InputImage, now_ns: int) -> tuple[Event, ...]:
@@ -90,20 +97,62 @@ class TrackingPlanner:
             ("category", book[g.label].name if g.label in book else g.label),)) for g in gone)
 
     def next_job(self, inp: InputImage, now_ns: int) -> Any:
-        from cell.fsm.pick_machine import PickJob
-
         trk = self.tracking
         table = trk.table
+        if self.deferred:
+            offer = inp.plan
+            if offer is None:
+                return None
+            trk.policy.apply_notes(offer.notes, table)
+            plan = offer.plan
+            if plan is None:
+                return None
+            t = table.get(plan.target_id)
+            if t is None or t.state is not TargetState.QUEUED or now_ns - offer.at_ns > self.offer_ttl_ns:
+                return None  # gone, taken or made too long ago: the next offer is made afresh
+            return self._start(plan, offer.place, now_ns)
         if table.version == self._replan_version and now_ns < self._replan_at_ns:
             return None  # nothing changed since the last look found nothing to start
         plan = trk.policy.choose(now_ns, inp.robot, table, trk.belt)
         if plan is None or plan.wait_s > self.start_wait_s:
-            self._replan_version = table.version
-            self._replan_at_ns = now_ns + self.replan_ns
-            if plan is not None:  # look again when it may start, if that is sooner
-                self._replan_at_ns = min(self._replan_at_ns, now_ns + max(
-                    0, int((plan.wait_s - self.start_wait_s) * 1e9)))
+            self._wait_for(plan, now_ns)
             return None
+        return self._start(plan, None, now_ns)
+
+    def propose(self, robot: Any, at_ns: int) -> PlanOffer | None:
+        """The heavy half of :meth:`next_job` (the search over the targets), run outside the
+        scan for the scan that starts at ``at_ns``; None when there is nothing new to offer."""
+        trk = self.tracking
+        table = trk.table
+        if not self.deferred or self.plan is not None:
+            return None
+        if table.version == self._replan_version and at_ns < self._replan_at_ns:
+            return None
+        pol = trk.policy
+        pol.notes = []
+        try:
+            plan = pol.choose(at_ns, robot, table, trk.belt)
+        finally:
+            notes, pol.notes = tuple(pol.notes), None
+        if plan is None or plan.wait_s > self.start_wait_s:
+            self._wait_for(plan, at_ns)
+            return PlanOffer(at_ns, None, notes) if notes else None
+        bin_ = self.cfg.bins.get(plan.choice.bin)
+        return PlanOffer(at_ns, plan, notes, self._over_bin(plan, tuple(bin_.at)) if bin_ is not None else None)
+
+    def _wait_for(self, plan: PickPlan | None, now_ns: int) -> None:
+        """Nothing to start now: look again when the table changes, when the waiting plan may
+        start, or after ``replan_s``."""
+        self._replan_version = self.tracking.table.version
+        self._replan_at_ns = now_ns + self.replan_ns
+        if plan is not None:  # look again when it may start, if that is sooner
+            self._replan_at_ns = min(self._replan_at_ns, now_ns + max(
+                0, int((plan.wait_s - self.start_wait_s) * 1e9)))
+
+    def _start(self, plan: PickPlan, place: Any, now_ns: int) -> Any:
+        from cell.fsm.pick_machine import PickJob
+
+        trk = self.tracking
         # a plan that meets the object at the window entry pre-positions the robot there: the
         # job (descend_at_ns / track_from_ns) keeps it from descending or closing too early
         bin_ = self.cfg.bins.get(plan.choice.bin)
@@ -116,7 +165,7 @@ class TrackingPlanner:
         script = trk.policy.script(plan, trk.belt)  # the reference policy: its moves, waited for
         if script is not None:
             kw["script"] = script
-        bin_xyz, bin_yaw = self._over_bin(plan, tuple(bin_.at))
+        bin_xyz, bin_yaw = place if place is not None else self._over_bin(plan, tuple(bin_.at))
         return PickJob(bin_xyz=bin_xyz, bin_yaw_deg=bin_yaw, reachable=trk.policy.in_workspace,
                        move_time=trk.policy.move_time, **kw)
 

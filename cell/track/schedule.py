@@ -139,14 +139,35 @@ class _PolicyBase:
         # (x, y, z[, r]) -> allowed: the configured workspace (the driver's rules), never a default
         self.in_workspace = in_workspace
         self.rejects: dict[str, int] = {}  # why candidates were passed over (cumulative)
+        # planning outside the scan collects what it finds here, for the step to apply
+        # (target id or -1, why, a rejection); None: applied at once (planning inside the step)
+        self.notes: list[tuple[int, str, bool]] | None = None
         lim = getattr(self.move_time, "limits", None)
         self.accel = float(getattr(self.move_time, "a_max", None)
                            or getattr(lim, "a_max", None) or 50000.0)
 
     def _reject(self, why: str, t: Target | None = None) -> None:
+        if self.notes is not None:
+            self.notes.append((t.id if t is not None else -1, why, True))
+            return
         self.rejects[why] = self.rejects.get(why, 0) + 1
         if t is not None:
             t.reason = why  # the table's "passed" record says why it was last passed over
+
+    def _note(self, t: Target, why: str) -> None:
+        if self.notes is not None:
+            self.notes.append((t.id, why, False))
+        else:
+            t.reason = why
+
+    def apply_notes(self, notes: Iterable[tuple[int, str, bool]], table: Any) -> None:
+        """What planning outside the scan found, applied in the step (the same effects)."""
+        for tid, why, rejected in notes:
+            if rejected:
+                self.rejects[why] = self.rejects.get(why, 0) + 1
+            t = table.get(tid) if tid >= 0 else None
+            if t is not None:
+                t.reason = why
 
     def tick_ok(self, now_ns: int) -> bool:
         return True
@@ -158,7 +179,7 @@ class _PolicyBase:
 
     def _tool(self, t: Target) -> ToolChoice | None:
         choice, why = choose_tool(t, self.book, self.params, self.tools, self.map)
-        t.reason = why  # "" when it may be picked: a stale reason must not outlive it
+        self._note(t, why)  # "" when it may be picked: a stale reason must not outlive it
         if choice is None:
             self._reject(why)
         return choice
@@ -265,7 +286,7 @@ class InterceptPolicy(_PolicyBase):
             # target that passes unpicked for that reason says so in its statistics record
             for _, _, _, o in ranked[seen:]:
                 if not o.reason:
-                    o.reason = "outranked"
+                    self._note(o, "outranked")
             # the chosen plan only: how late its grasp may still start (a walk along the belt)
             return None if plan is None else self._with_last_start(plan, down)
 

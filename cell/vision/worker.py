@@ -55,7 +55,7 @@ class WorkerConfig:
     queue_size: int = 32  # batches
     heartbeat_period_s: float = 0.1
     idle_sleep_s: float = 0.005  # when the source has no frame yet
-    nice: int = 5  # the worker yields the CPU to the scan
+    nice: int = 10  # the worker yields the CPU to the scan and the bus loops (vision.nice)
     threads: int = 1  # OpenCV threads in the worker
 
 
@@ -96,9 +96,9 @@ def worker_main(cfg: WorkerConfig, q: mp.Queue, shared, err, speed, stop) -> Non
     parent = os.getppid()
     _die_with_parent()
     try:
-        if cfg.nice:
-            try:
-                os.nice(cfg.nice)
+        if cfg.nice and os.getpriority(os.PRIO_PROCESS, 0) < cfg.nice:
+            try:  # absolute, not relative to the cell's own (raising it is always allowed)
+                os.setpriority(os.PRIO_PROCESS, 0, cfg.nice)
             except OSError:
                 pass
         import cv2

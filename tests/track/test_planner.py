@@ -184,3 +184,83 @@ def test_an_idle_planner_replans_on_change_not_every_scan(cfg):
     # between two looks: at most replan_s, unless the table changed
     gaps = [b - a for a, b in zip(gated, gated[1:])]
     assert max(gaps) <= 50_000_000
+
+
+def _run_to_job(pl, cfg, frame, deferred: bool, label: str, scans: int = 1200):
+    """Scans of 10 ms with one detection at scan 10; with ``deferred`` the search runs between
+    scans (``propose``) and its offer is the next scan's ``inp.plan``, as the runtime does it.
+    Returns (job, the scan it started in, offers seen)."""
+    t0 = 1_000_000_000
+    robot = RobotIn(x=0.0, y=0.0, z=-790.0, health=Health.OK, powered=True)
+    offer, offers = None, 0
+    for i in range(scans):
+        now = t0 + i * 10_000_000
+        enc = EncoderIn(count=104.0 * i * 0.01 / KE, t_ns=now, health=Health.OK)
+        dets = (det(t0 + 5_000_000, 0.0, 0.0, label=label),) if i == 10 else ()
+        pl.observe(InputImage(encoder=enc, robot=robot, detections=dets), now)
+        job = pl.next_job(InputImage(encoder=enc, robot=robot, plan=offer), now)
+        if job is not None:
+            return job, i, offers
+        offer = pl.propose(robot, now + 10_000_000) if deferred else None
+        offers += offer is not None
+    return None, scans, offers
+
+
+def _gripper_label(cfg) -> str:
+    recipe = next(r for r in cfg.recipes if r.tool == "gripper" and r.width_range_mm[0] <= 60 <= r.width_range_mm[1]
+                  and r.length_range_mm[0] <= 200 <= r.length_range_mm[1])
+    return sorted(recipe.labels)[0]
+
+
+def test_a_deferred_planner_starts_only_what_an_offer_brings(cfg):
+    """The search runs outside the step: the step starts the offered plan (the same pick the
+    inline planner starts, one scan later) and never searches itself."""
+    from cell.track.planner import TrackingPlanner
+
+    frame = nominal_frame()
+    label = _gripper_label(cfg)
+    inline, i_inline, _ = _run_to_job(TrackingPlanner(cfg, frame), cfg, frame, False, label)
+    pl = TrackingPlanner(cfg, frame, deferred=True)
+    calls = []
+    choose = pl.tracking.policy.choose
+    pl.tracking.policy.choose = lambda *a, **k: calls.append(1) or choose(*a, **k)
+    job, i_def, offers = _run_to_job(pl, cfg, frame, True, label)
+    assert inline is not None and job is not None
+    # made after a scan for the next one's time: the same scan as inline, or one later when
+    # what opened the way (a detection) arrived in the scan itself
+    assert offers >= 1 and i_def in (i_inline, i_inline + 1)
+    assert (job.target_id, job.category, job.tool, job.bin_xyz) == \
+        (inline.target_id, inline.category, inline.tool, inline.bin_xyz)
+    assert pl.tracking.table.get(job.target_id).state == "assigned"
+    n = len(calls)
+    # with a pick running nothing more is searched, and a step without an offer starts nothing
+    assert pl.propose(RobotIn(health=Health.OK, powered=True), 99 * 10 ** 9) is None and len(calls) == n
+    assert pl.next_job(InputImage(), 99 * 10 ** 9) is None and len(calls) == n
+
+
+def test_an_offer_for_a_target_that_left_or_an_old_offer_starts_nothing(cfg):
+    from dataclasses import replace
+
+    from cell.core.image import PlanOffer
+    from cell.track.planner import TrackingPlanner
+
+    frame = nominal_frame()
+    label = _gripper_label(cfg)
+    pl = TrackingPlanner(cfg, frame, deferred=True)
+    job, i, _ = _run_to_job(pl, cfg, frame, True, label)
+    assert job is not None
+    plan = pl.plan
+    table = pl.tracking.table
+    table.release(job.target_id)
+    pl.plan = None
+    now = plan.t_plan_ns
+    # too old: made more than two scan periods before the scan that reads it
+    old = PlanOffer(now - int(2.5 * cfg.timing.scan_period_ms * 1e6), plan)
+    assert pl.next_job(InputImage(plan=old), now) is None
+    assert table.get(job.target_id).state == "queued"
+    # the reasons found by the search are applied by the step, even with no plan
+    notes = PlanOffer(now, None, ((job.target_id, "outranked", False), (-1, "budget", True)))
+    assert pl.next_job(InputImage(plan=notes), now) is None
+    assert table.get(job.target_id).reason == "outranked" and pl.tracking.policy.rejects.get("budget") == 1
+    table.mark_missed(job.target_id, "gone", now)
+    assert pl.next_job(InputImage(plan=replace(old, at_ns=now)), now) is None  # its target has left
