@@ -7,6 +7,12 @@ timing:
   watchdog_ms: 100           # a scan stalled longer than this faults the cell
   stats_window: 5000         # scans in the rolling lateness/duration statistics
   rt_priority: 0             # SCHED_FIFO priority when the host allows (0 = off)
+  # io_rt_priority: 49       # the bus loops and the robot driver (default: rt_priority - 1)
+  scan_nice: -10             # without rt_priority: the scan thread's nice (needs CAP_SYS_NICE)
+  io_nice: -5                # ... and the bus loops' (the log line scan.priorities says what each got)
+  gil_switch_us: 100         # a thread holding the interpreter lock gives it up this soon
+  spin_us: 120               # the scan spins (does not sleep) at least this long before a deadline,
+  spin_max_us: 1200          # and up to this long while the host wakes it late (0: fixed spin)
   cpu_affinity: []           # e.g. [1] to pin the scan to core 1
   gc_slack_ms: 1.0           # run the garbage collector only with this much slack left
   shutdown_ms: 2000          # SIGTERM → safe outputs → exit within this
@@ -92,6 +98,7 @@ vision:
   min_confidence: 0.5
   on_down: pause             # vision lost: finish picks in flight, then pause | fault
   restart_backoff_ms: 500
+  nice: 10                   # the worker's nice value: the scan and the bus loops have the CPU first
 
 policy:
   name: intercept            # intercept | baseline (the reference software's policy)

@@ -254,6 +254,12 @@ class ScanEngine:
         self.last_scan_end_ns = 0
         self.next_deadline_ns = 0  # of the scan after the one that just ran (for the slack hook)
 
+    def quiet_window(self, after_ns: int = 200_000, guard_ns: int = 100_000) -> tuple[int, int, int]:
+        """(start, end, period) of the next scan's window: from before its spin (less ``guard``)
+        to ``after`` past its deadline; threads that share the interpreter lock keep out of it."""
+        d = self.next_deadline_ns
+        return d - self.spin_ns - guard_ns, d + after_ns, self.period_ns
+
     def request_stop(self) -> None:
         self._stop.set()
 
@@ -275,6 +281,7 @@ class ScanEngine:
         busy_until = 0  # when the scan thread's own work (scan, collection, slack hooks) ended
         start = clock()
         deadline = start + period
+        self.next_deadline_ns = deadline
         end = start + duration_ns if duration_ns else None
         try:
             while not self._stop.is_set():

@@ -140,6 +140,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     setup_logging(args.log_level)
     cfg = load_config(args.config)
+    if args.rt is not None or args.period_ms is not None:
+        from cell.config.timing import with_overrides
+
+        cfg = replace(cfg, timing=with_overrides(cfg.timing, rt_priority=args.rt, scan_period_ms=args.period_ms))
     d = run_demo(cfg, args.scenario, args.seconds, args.seed, args.recalibrate, why=args.why)
     if args.json:
         print(json.dumps(d, default=str))
@@ -172,6 +176,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=120.0)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--recalibrate", action="store_true", help="calibrate again even if a valid file exists")
+    p.add_argument("--rt", type=int, default=None, metavar="PRIORITY",
+                   help="the scan at SCHED_FIFO PRIORITY and the bus loops one below (timing.rt_priority)")
+    p.add_argument("--period-ms", type=float, default=None, help="the scan period (timing.scan_period_ms)")
     p.add_argument("--why", action="store_true",
                    help="put each late scan down to its cause (step, cpu, gil, host) and show who used the CPU")
     p.add_argument("--json", action="store_true")

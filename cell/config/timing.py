@@ -56,3 +56,21 @@ def load(top: Section) -> Timing:
                                f"({0.8 * t.scan_period_ms * 1e3:g} µs), or 0 for a fixed spin")
     s.finish()
     return t
+
+
+def with_overrides(t: Timing, *, rt_priority: int | None = None, scan_period_ms: float | None = None) -> Timing:
+    """``t`` with a command line's ``--rt`` / ``--period-ms`` in place, the options that follow
+    from them with it (the bus loops just below the scan, the spin within the period)."""
+    from dataclasses import replace
+
+    if rt_priority is not None:
+        if not 0 <= rt_priority <= 99:
+            raise ValueError(f"--rt must be 0..99 (a SCHED_FIFO priority), got {rt_priority}")
+        t = replace(t, rt_priority=rt_priority, io_rt_priority=max(rt_priority - 1, 0))
+    if scan_period_ms is not None:
+        if not 0.5 <= scan_period_ms <= 100.0:
+            raise ValueError(f"--period-ms must be 0.5..100, got {scan_period_ms:g}")
+        t = replace(t, scan_period_ms=scan_period_ms,
+                    spin_us=min(t.spin_us, 0.2 * scan_period_ms * 1e3),
+                    spin_max_us=min(t.spin_max_us, 0.6 * scan_period_ms * 1e3))
+    return t

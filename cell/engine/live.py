@@ -153,6 +153,10 @@ class DriverPlant:
             from cell.core.image import ConveyorOut
             d["conveyor"].apply(ConveyorOut())
 
+    def set_quiet(self, quiet: Any) -> None:
+        """The scan's window, kept free of bus transactions (``cell.io.bus``)."""
+        self.modbus.set_quiet(quiet)
+
     def io_threads(self) -> tuple[Any, ...]:
         """The bus loops and the robot driver's thread (for their priorities)."""
         return tuple(th for th in (*self.modbus.threads(), self.robot.thread) if th is not None)

@@ -8,7 +8,11 @@ Devices on one RS485 line (or one Modbus TCP connection) share a :class:`Bus`.  
   waits at most one transaction;
 * reads every poll that is due; period 0 means "every bus turn" (the encoder), slower
   devices poll less often;
-* paces turns with ``min_turn_s`` so a fast peer does not turn the loop into a spin.
+* paces turns with ``min_turn_s`` so a fast peer does not turn the loop into a spin;
+* starts no transaction that would run into the scan's window (``quiet``, set by the running
+  cell: from just before each deadline to just after the scan): a transaction's framing,
+  parsing and the devices' handlers hold the interpreter lock, and a scan that wakes while a
+  bus loop holds it starts late.
 
 It never runs inside the scan and never raises: the devices see replies (with request
 midpoint timestamps) and the scan sees staleness through the devices' snapshots.
@@ -47,9 +51,12 @@ class BusStats:
     connects: int = 0
     connect_failures: int = 0
     handler_errors: int = 0
+    quiet_waits: int = 0  # transactions held back until the scan had run
 
 
 Job = Callable[[ModbusLink], None]
+# the scan's next window: (start_ns, end_ns, scan period ns)
+QuietFn = Callable[[], tuple[int, int, int]]
 
 
 class Bus:
@@ -68,6 +75,8 @@ class Bus:
         self.connected = False
         self.last_error = ""
         self._running_job = False
+        self.quiet: QuietFn | None = None
+        self._txn_ns = 300_000  # what a transaction takes here (moving average)
 
     @property
     def polls(self) -> tuple[Poll, ...]:
@@ -143,8 +152,10 @@ class Bus:
             for poll in self._turn_polls(turn_start):
                 if lost or self._stop.is_set():
                     break
+                self._keep_out_of_scan()
                 now = time.monotonic_ns()
                 reply = self.link.read(poll.unit, poll.table, poll.address, poll.count)
+                self._txn_ns += (time.monotonic_ns() - now - self._txn_ns) // 8
                 poll.next_due_ns = now + poll.period_ns
                 self.stats.reads += 1
                 if reply.kind == ReplyKind.TIMEOUT:
@@ -206,6 +217,22 @@ class Bus:
             if p.unit == unit:
                 p.next_due_ns = max(p.next_due_ns, now + max(delay, p.period_ns))
 
+    def _keep_out_of_scan(self) -> None:
+        """Wait for the end of the scan's window if a transaction started now would run into it
+        (not on a line so slow that no transaction fits between two windows: a serial line at
+        low baud spends its transactions waiting on the wire, without the lock)."""
+        q = self.quiet
+        if q is None:
+            return
+        start, end, period = q()
+        txn = self._txn_ns
+        if txn + (end - start) > 0.8 * period:
+            return
+        now = time.monotonic_ns()
+        if start - txn < now < end:
+            self.stats.quiet_waits += 1
+            self._stop.wait((end - now) / 1e9)
+
     def _wait(self, seconds: float) -> None:
         self._wake.wait(seconds)
         self._wake.clear()
@@ -214,6 +241,7 @@ class Bus:
         """Run queued jobs; True if the connection was lost meanwhile."""
         while self._jobs:
             self._running_job = True  # before popleft: `busy` never sees an empty queue in between
+            self._keep_out_of_scan()
             job = self._jobs.popleft()
             self._call(job, self.link)
             self._running_job = False

@@ -23,7 +23,7 @@ from cell.config.devices.common import BUS_TURN_S
 from cell.config.devices import ConveyorSpec, DeviceSpec, EncoderSpec, ModbusDeviceSpec, SafetySpec, VacuumSpec
 from cell.core.image import (ConveyorIn, ConveyorOut, EncoderIn, GripperIn, GripperMode, GripperOut,
                              Health, SafetyIn, VacuumIn)
-from cell.io.bus import Bus, Poll
+from cell.io.bus import Bus, Poll, QuietFn
 from cell.io.modbus import BusSpec, ModbusLink, Reply, ReplyKind
 from cell.io.profile import Profile, Register, load_profile, plan_reads, resolve_profiles
 from cell.io.rmaxis import PUSHES, AxisCommand, AxisMap, finger_state
@@ -624,6 +624,11 @@ class ModbusIO:
         for b in self.buses:
             b.start()
         return self
+
+    def set_quiet(self, quiet: "QuietFn | None") -> None:
+        """Keep every bus loop's transactions out of the scan's window (see :mod:`cell.io.bus`)."""
+        for b in self.buses:
+            b.quiet = quiet
 
     def threads(self) -> tuple[threading.Thread, ...]:
         """The running bus loops."""

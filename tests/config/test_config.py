@@ -43,6 +43,10 @@ BROKEN = [
      "scan_period_ms"),
     ("cell.yaml", "  watchdog_ms: 100", "  watchdog_ms: 100\n  watchdgo_ms: 5", "timing.watchdgo_ms",
      "unknown option", "watchdgo_ms"),
+    ("cell.yaml", "  rt_priority: 0 ", "  rt_priority: 50\n  io_rt_priority: 50\n ", "timing.io_rt_priority",
+     "must be below rt_priority (50)", "io_rt_priority"),
+    ("cell.yaml", "spin_max_us: 1200", "spin_max_us: 1900", "timing.spin_max_us", "must be between spin_us",
+     "spin_max_us"),
     ("cell.yaml", "bus: rs485,   unit: 6", "bus: rs458,   unit: 6", "devices.conveyor.bus", "not defined under buses",
      "conveyor:"),
     ("cell.yaml", "unit: 10, profile", "unit: 300, profile", "devices.encoder.unit", "must be <= 247", "encoder:"),
@@ -196,3 +200,13 @@ def test_a_pick_window_out_of_reach_for_a_tool_is_refused_by_check_and_at_start(
     assert "tools.suction.offset_mm" in captured.err and "never pick bag, carton" in captured.err
     with pytest.raises(ConfigError):
         build_controller(load_config(cfg), cal.calib, synthetic=False)
+
+
+def test_command_line_timing_overrides_carry_what_follows_from_them() -> None:
+    from cell.config.timing import Timing, with_overrides
+
+    t = with_overrides(Timing(), rt_priority=50, scan_period_ms=1.0)
+    assert (t.rt_priority, t.io_rt_priority, t.scan_period_ms) == (50, 49, 1.0)
+    assert t.spin_us <= 200.0 and t.spin_max_us <= 600.0  # the spin stays inside the shorter period
+    with pytest.raises(ValueError, match="--rt must be 0..99"):
+        with_overrides(Timing(), rt_priority=120)

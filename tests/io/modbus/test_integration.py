@@ -250,3 +250,35 @@ def test_buses_are_busy_until_their_writes_have_gone(peers, rig_factory) -> None
     release.set()
     assert wait_until(lambda: not io.busy())
     assert rig["vacuum"].snapshot().valve_on
+
+
+def test_transactions_keep_out_of_the_scans_window_and_the_encoder_stays_fresh(plant, peers, rig_factory) -> None:
+    """``Bus.quiet``: no transaction starts in the scan's window (its framing and handlers would
+    hold the interpreter lock when the scan wakes); between windows the bus still polls."""
+    import time
+
+    period, before, after = 2_000_000, 400_000, 200_000
+
+    def window() -> tuple[int, int, int]:
+        now = time.monotonic_ns()
+        d = -(-(now - after) // period) * period  # the next deadline not yet passed by `after`
+        return d - before, d + after, period
+
+    rig = rig_factory(reference_specs(), tcp_bus(peers))
+    (bus,) = rig.buses
+    assert wait_until(lambda: all_ok(rig))
+    starts: list[int] = []
+    read = bus.link.read
+
+    def timed_read(*a, **k):  # noqa: ANN002, ANN003, ANN202
+        starts.append(time.monotonic_ns())
+        return read(*a, **k)
+
+    bus.link.read = timed_read
+    bus.quiet = window
+    time.sleep(1.0)
+    bus.quiet = None
+    inside = [t for t in starts if (t % period) > period - before + 50_000 or (t % period) < after - 50_000]
+    assert len(starts) > 150  # still ~4 reads per 4 ms turn
+    assert len(inside) <= 0.05 * len(starts), (len(inside), len(starts))  # ungated: ~30 %
+    assert bus.stats.quiet_waits > 0 and rig["encoder"].snapshot().health == Health.OK
