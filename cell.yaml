@@ -10,7 +10,7 @@ timing:
   # io_rt_priority: 49       # the bus loops and the robot driver (default: rt_priority - 1)
   scan_nice: -10             # without rt_priority: the scan thread's nice (needs CAP_SYS_NICE)
   io_nice: -5                # ... and the bus loops' (the log line scan.priorities says what each got)
-  gil_switch_us: 100         # a thread holding the interpreter lock gives it up this soon
+  gil_switch_us: 25          # a thread holding the interpreter lock gives it up this soon
   spin_us: 120               # the scan spins (does not sleep) at least this long before a deadline,
   spin_max_us: 1200          # and up to this long while the host wakes it late (0: fixed spin)
   cpu_affinity: []           # e.g. [1] to pin the scan to core 1

@@ -1,7 +1,10 @@
 """The scan engine: fixed period, absolute deadlines, read → step → write, statistics, watchdog.
 
 Deadlines are absolute (``next += period``); the engine sleeps to just before the deadline and
-spins the last few tens of microseconds, so lateness stays small without burning a core.
+spins the rest (``spin_ns``, 120 µs by default).  With ``spin_max_ns`` the spin follows the host:
+as long as its sleeps overshoot (p99 of the last 512), up to that limit — a virtual CPU that went
+idle may be woken a millisecond late, one that spins is already running at the deadline.  An
+optional ``probe`` (``cell.engine.lateness``) sees every scan start and end.
 An overrun skips the missed periods and counts them (ros2_control style) instead of running
 catch-up scans.  A watchdog thread notices a scan that has not finished within the limit and
 calls ``on_stall`` (which puts the outputs into a safe state through the drivers) — the next
@@ -31,6 +34,8 @@ class Probe(Protocol):
     """Optional diagnostics around each scan (``cell.engine.lateness.LatenessProbe``)."""
 
     def start(self) -> None: ...
+
+    period_ns: int
 
     def scan_started(self, lateness_ns: int, previous_overran: bool) -> None: ...
 
@@ -276,6 +281,7 @@ class ScanEngine:
         self.watchdog.start()
         probe = self.probe
         if probe is not None:
+            probe.period_ns = period
             probe.start()
         self.running = True
         busy_until = 0  # when the scan thread's own work (scan, collection, slack hooks) ended

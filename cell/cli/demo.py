@@ -130,7 +130,8 @@ def _host_floor(cfg: Config, seconds: float = 5.0) -> dict[str, Any]:
     worker and the drivers already going: the same engine with a step that does nothing."""
     from cell.bench.scan import run_scan_bench
 
-    d = run_scan_bench(cfg, cfg.timing.scan_period_ms, seconds, load=False, empty=True)
+    d = run_scan_bench(cfg, cfg.timing.scan_period_ms, seconds, load=False, rt=cfg.timing.rt_priority,
+                       cpus=cfg.timing.cpu_affinity, empty=True)
     return {"seconds": seconds, "lateness_us": d["lateness_us"], "overrun_rate": d["overrun_rate"],
             "overruns": d["overruns"], "overrun_events": d["overrun_events"], "longest_stall_ms": d["longest_stall_ms"]}
 

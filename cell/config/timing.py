@@ -15,7 +15,8 @@ class Timing:
     io_rt_priority: int = 0  # SCHED_FIFO of the bus loops and the robot driver (0 = off)
     scan_nice: int = -10  # without rt_priority: the scan thread's nice value (needs CAP_SYS_NICE)
     io_nice: int = -5  # likewise for the bus loops and the robot driver
-    gil_switch_us: float = 100.0  # a thread holding the interpreter lock yields it this soon
+    gil_switch_us: float = 25.0  # a thread holding the interpreter lock yields it this soon
+    bus_quiet: bool = True  # bus loops start no transaction in the scan's window
     spin_us: float = 120.0  # the scan thread spins (does not sleep) at least this long before a deadline
     spin_max_us: float = 1200.0  # ... and up to this long while its sleeps overshoot (0: fixed spin)
     cpu_affinity: tuple[int, ...] = ()
@@ -36,7 +37,8 @@ def load(top: Section) -> Timing:
         io_rt_priority=s.getint("io_rt_priority", max(rt - 1, 0), minval=0, maxval=99),
         scan_nice=s.getint("scan_nice", -10, minval=-20, maxval=19),
         io_nice=s.getint("io_nice", -5, minval=-20, maxval=19),
-        gil_switch_us=s.getfloat("gil_switch_us", 100.0, minval=20.0, maxval=5000.0, unit="µs"),
+        bus_quiet=s.getbool("bus_quiet", True),
+        gil_switch_us=s.getfloat("gil_switch_us", 25.0, minval=20.0, maxval=5000.0, unit="µs"),
         spin_us=s.getfloat("spin_us", 120.0, minval=0.0, maxval=100000.0, unit="µs"),
         spin_max_us=s.getfloat("spin_max_us", min(1200.0, 0.6 * period * 1e3), minval=0.0, maxval=100000.0,
                                unit="µs"),

@@ -56,12 +56,13 @@ class LatenessReport:
     culprits: list[tuple[str, str, int]]  # (cause, task, late scans)
     cpu_share: dict[str, float]  # fraction of one core each task group used over the run
     seconds: float
+    stalls_by_cause: dict[str, int] = field(default_factory=dict)  # late by a whole period or more
 
     def as_dict(self) -> dict[str, object]:
         return {"late_us": self.late_us, "scans": self.scans, "late": self.late, "by_cause": self.by_cause,
                 "lateness_ms_by_cause": self.lateness_ms_by_cause,
                 "culprits": [{"cause": c, "task": t, "scans": n} for c, t, n in self.culprits],
-                "cpu_share": self.cpu_share, "seconds": self.seconds}
+                "cpu_share": self.cpu_share, "seconds": self.seconds, "stalls_by_cause": self.stalls_by_cause}
 
     def lines(self) -> list[str]:
         out = [f"late scans (> {self.late_us:g} µs): {self.late} of {self.scans}"]
@@ -69,8 +70,9 @@ class LatenessReport:
             n = self.by_cause.get(c, 0)
             if n:
                 who = ", ".join(f"{t} {k}" for cc, t, k in self.culprits if cc == c)
-                out.append(f"  {c:5s} {n:6d} scans, {self.lateness_ms_by_cause[c]:9.1f} ms late in all"
-                           + (f"  ({who})" if who and c in ("cpu", "gil") else ""))
+                st = self.stalls_by_cause.get(c, 0)
+                out.append(f"  {c:5s} {n:6d} scans ({st} a period or more), {self.lateness_ms_by_cause[c]:9.1f} ms "
+                           f"late in all" + (f"  ({who})" if who and c in ("cpu", "gil") else ""))
         share = ", ".join(f"{k} {v:.0%}" for k, v in sorted(self.cpu_share.items(), key=lambda kv: -kv[1]) if v >= 0.005)
         out.append(f"  CPU used (share of one core): {share}")
         return out
@@ -93,6 +95,8 @@ class LatenessProbe:
         self.scans = 0
         self.late = 0
         self.by_cause: collections.Counter[str] = collections.Counter()
+        self.stalls_by_cause: collections.Counter[str] = collections.Counter()  # late by a period or more
+        self.period_ns = 0
         self.late_ns_by_cause: collections.Counter[str] = collections.Counter()
         self.culprits: collections.Counter[tuple[str, str]] = collections.Counter()
         self._retired: collections.Counter[str] = collections.Counter()  # CPU ns of tasks that ended
@@ -142,6 +146,8 @@ class LatenessProbe:
             cause, who = "host", ""
         self.by_cause[cause] += 1
         self.late_ns_by_cause[cause] += lateness_ns
+        if self.period_ns and lateness_ns >= self.period_ns:
+            self.stalls_by_cause[cause] += 1
         if who:
             self.culprits[(cause, who)] += 1
 
@@ -157,7 +163,8 @@ class LatenessProbe:
                 per_cause[c].append((c, who, n))
         return LatenessReport(self.late_us, self.scans, self.late, {c: self.by_cause[c] for c in CAUSES},
                               {c: self.late_ns_by_cause[c] / 1e6 for c in CAUSES},
-                              [x for c in CAUSES for x in per_cause.get(c, [])], share, seconds)
+                              [x for c in CAUSES for x in per_cause.get(c, [])], share, seconds,
+                              {c: self.stalls_by_cause[c] for c in CAUSES})
 
     def close(self) -> None:
         for t in self._tasks.values():
@@ -221,4 +228,4 @@ def why_lines(d: dict[str, object]) -> list[str]:
     """:meth:`LatenessReport.lines` from its ``as_dict`` (what the JSON outputs carry)."""
     culprits = [(c["cause"], c["task"], c["scans"]) for c in d["culprits"]]  # type: ignore[attr-defined]
     return LatenessReport(d["late_us"], d["scans"], d["late"], d["by_cause"], d["lateness_ms_by_cause"],  # type: ignore[arg-type]
-                          culprits, d["cpu_share"], d["seconds"]).lines()  # type: ignore[arg-type]
+                          culprits, d["cpu_share"], d["seconds"], d.get("stalls_by_cause", {})).lines()  # type: ignore[arg-type]

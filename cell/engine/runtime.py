@@ -169,7 +169,7 @@ class CellRuntime:
         io_threads = getattr(self.io, "io_threads", lambda: ())()
         apply_priorities(self.cfg.timing, io_threads, self.log)
         set_quiet = getattr(self.io, "set_quiet", None)
-        if set_quiet is not None:  # the bus loops keep their lock-holding work out of the scan
+        if set_quiet is not None and self.cfg.timing.bus_quiet:  # bus loops keep their lock-holding work out of the scan
             set_quiet(self.engine.quiet_window)
 
     def run(self, duration_s: float | None = None, install_signals: bool = True) -> ScanStatistics:
