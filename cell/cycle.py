@@ -254,6 +254,7 @@ class ScanEngine:
         self.spin_max_ns = spin_max_ns
         self._overshoot = np.zeros(512, dtype=np.int64)
         self._n_over = 0
+        self._schedstat_fd = -1
         self._stop = threading.Event()
         self.running = False
         self.last_scan_end_ns = 0
@@ -283,6 +284,11 @@ class ScanEngine:
         if probe is not None:
             probe.period_ns = period
             probe.start()
+        if self.spin_max_ns and self._schedstat_fd < 0:
+            try:
+                self._schedstat_fd = os.open(f"/proc/self/task/{threading.get_native_id()}/schedstat", os.O_RDONLY)
+            except OSError:
+                pass
         self.running = True
         busy_until = 0  # when the scan thread's own work (scan, collection, slack hooks) ended
         start = clock()
@@ -326,6 +332,9 @@ class ScanEngine:
         finally:
             self.running = False
             self.watchdog.stop()
+            if self._schedstat_fd >= 0:
+                os.close(self._schedstat_fd)
+                self._schedstat_fd = -1
             gc.enable()
             gc.unfreeze()
         return self.snapshot()
@@ -339,15 +348,28 @@ class ScanEngine:
         clock, spin = self.clock, self.spin_ns
         left = deadline - clock()
         if left > spin:
+            queued = self._queued_ns()
             time.sleep((left - spin) / 1e9)
             woke = clock()
             if self.spin_max_ns:
-                self._note_overshoot(woke - (deadline - spin))
+                # the time spent runnable behind other tasks is not a late wake-up: spinning
+                # would not help against it (under CFS it would only use up the scan's share)
+                self._note_overshoot(woke - (deadline - spin) - (self._queued_ns() - queued))
         else:
             woke = clock()
         while clock() < deadline:
             pass
         return woke
+
+    def _queued_ns(self) -> int:
+        """The scan thread's time on a run queue so far (Linux schedstat), 0 where unknown."""
+        fd = self._schedstat_fd
+        if fd < 0:
+            return 0
+        try:
+            return int(os.pread(fd, 96, 0).split()[1])
+        except (OSError, IndexError, ValueError):
+            return 0
 
     def _note_overshoot(self, ns: int) -> None:
         a = self._overshoot

@@ -142,3 +142,19 @@ def test_a_threads_nice_value_is_its_own() -> None:
     th.join()
     assert got and got[0].startswith("other nice ")
     assert describe_priority() != got[0]  # the calling thread kept its own
+
+
+def test_the_spin_follows_the_hosts_late_wake_ups_within_its_limits() -> None:
+    e = ScanEngine(2_000_000, lambda: InputImage(), lambda i, n: OutputImage(), lambda o: None,
+                   spin_ns=120_000, spin_max_ns=900_000)
+    for _ in range(512):
+        e._note_overshoot(400_000)  # sleeps that end 400 µs late
+    assert e.spin_ns == 500_000  # p99 and a quarter
+    for _ in range(512):
+        e._note_overshoot(5_000_000)
+    assert e.spin_ns == 900_000  # never past spin_max
+    for _ in range(512):
+        e._note_overshoot(-20_000)  # on time again (or early): back to the floor
+    assert e.spin_ns == 120_000
+    fixed = ScanEngine(2_000_000, lambda: InputImage(), lambda i, n: OutputImage(), lambda o: None)
+    assert fixed.run(max_cycles=20).spin_us == pytest.approx(120.0)  # no spin_max: a fixed spin
