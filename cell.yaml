@@ -12,7 +12,7 @@ timing:
   io_nice: -5                # ... and the bus loops' (the log line scan.priorities says what each got)
   gil_switch_us: 25          # a thread holding the interpreter lock gives it up this soon
   spin_us: 120               # the scan spins (does not sleep) at least this long before a deadline,
-  spin_max_us: 1200          # and up to this long while the host wakes it late (0: fixed spin)
+  spin_max_us: 1200          # and, with rt_priority, up to this long while the host wakes it late (0: fixed)
   cpu_affinity: []           # e.g. [1] to pin the scan to core 1
   gc_slack_ms: 1.0           # run the garbage collector only with this much slack left
   shutdown_ms: 2000          # SIGTERM → safe outputs → exit within this

@@ -20,7 +20,7 @@ from cell.control.controller import Controller, Planner
 from cell.cycle import ScanEngine
 from cell.core.image import Command, CommandKind, InputImage, OutputImage
 from cell.engine.lateness import LatenessProbe, why_lines
-from cell.engine.priorities import apply_priorities
+from cell.engine.priorities import apply_priorities, spin_limit_ns
 from cell.engine.slackplan import SlackPlanner
 from cell.sim.plant_io import RealTimePlant
 
@@ -108,7 +108,7 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
                         window=max(1000, int(seconds * 1000 / period_ms)),
                         watchdog_ns=cfg.timing.watchdog_ms * 1_000_000, gc_slack_ns=int(cfg.timing.gc_slack_ms * 1e6),
                         slack=None if empty else slack, probe=probe, spin_ns=int(cfg.timing.spin_us * 1e3),
-                                 spin_max_ns=int(cfg.timing.spin_max_us * 1e3))
+                                 spin_max_ns=spin_limit_ns(cfg.timing, got))
     why = None
     try:
         stats = engine.run(duration_ns=int(seconds * 1e9))

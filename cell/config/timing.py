@@ -18,7 +18,7 @@ class Timing:
     gil_switch_us: float = 25.0  # a thread holding the interpreter lock yields it this soon
     bus_quiet: bool = True  # bus loops start no transaction in the scan's window
     spin_us: float = 120.0  # the scan thread spins (does not sleep) at least this long before a deadline
-    spin_max_us: float = 1200.0  # ... and up to this long while its sleeps overshoot (0: fixed spin)
+    spin_max_us: float = 1200.0  # ... and, at rt_priority, up to this long while its sleeps overshoot (0: fixed)
     cpu_affinity: tuple[int, ...] = ()
     gc_slack_ms: float = 1.0  # collect generation 0 only when this much slack is left
     shutdown_ms: float = 2000.0  # SIGTERM → safe outputs → exit within this

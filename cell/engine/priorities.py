@@ -39,6 +39,14 @@ def saved_priorities() -> Callable[[], None]:
     return restore
 
 
+def spin_limit_ns(t: Timing, got: dict[str, Any]) -> int:
+    """How far the engine's spin may grow: ``spin_max_us`` for a SCHED_FIFO scan only.  Under
+    the fair scheduler a long spin uses up the scan thread's share (it is then queued behind the
+    vision worker and the simulator at its next wake-up) and takes the CPU from the device peers
+    of a co-located simulator; there the spin stays ``spin_us``."""
+    return int(t.spin_max_us * 1e3) if str(got.get("scan", "")).startswith("fifo") else 0
+
+
 def apply_priorities(t: Timing, io_threads: Iterable[threading.Thread], log: Any = None) -> dict[str, Any]:
     """Call from the scan thread before the scan starts; returns what was granted (and logs it,
     unless ``log`` is None: a benchmark prints it itself)."""

@@ -22,7 +22,7 @@ from typing import Any, Callable, Protocol
 from cell.config.loader import Config
 from cell.control.controller import Controller
 from cell.cycle import ScanEngine, ScanStatistics
-from cell.engine.priorities import apply_priorities, saved_priorities
+from cell.engine.priorities import apply_priorities, saved_priorities, spin_limit_ns
 from cell.core.image import Command, CommandKind, Event, InputImage, JogRequest, OutputImage
 from cell.core.log import get_logger, log_event
 from cell.engine.record import Recorder
@@ -95,8 +95,7 @@ class CellRuntime:
         self.engine = ScanEngine(cfg.period_ns, self._read, self._step, self._write,
                                  window=cfg.timing.stats_window, watchdog_ns=int(cfg.timing.watchdog_ms * 1e6),
                                  on_stall=self._on_stall, gc_slack_ns=int(cfg.timing.gc_slack_ms * 1e6),
-                                 slack=self._slack, spin_ns=int(cfg.timing.spin_us * 1e3),
-                                 spin_max_ns=int(cfg.timing.spin_max_us * 1e3))
+                                 slack=self._slack, spin_ns=int(cfg.timing.spin_us * 1e3))
         self._inp: InputImage | None = None
         self._slack_hooks: list[Callable[[int], None]] = []
         # the planner's search in the slack after each scan, when the planner plans that way
@@ -167,7 +166,8 @@ class CellRuntime:
     # -- life cycle ------------------------------------------------------------------------------
     def _priorities(self) -> None:
         io_threads = getattr(self.io, "io_threads", lambda: ())()
-        apply_priorities(self.cfg.timing, io_threads, self.log)
+        got = apply_priorities(self.cfg.timing, io_threads, self.log)
+        self.engine.spin_max_ns = spin_limit_ns(self.cfg.timing, got)
         set_quiet = getattr(self.io, "set_quiet", None)
         if set_quiet is not None and self.cfg.timing.bus_quiet:  # bus loops keep their lock-holding work out of the scan
             set_quiet(self.engine.quiet_window)
