@@ -377,4 +377,5 @@ class ScanEngine:
         self._n_over += 1
         if self._n_over % len(a) == 0:
             want = int(np.percentile(a, 99) * 1.25)
-            self.spin_ns = min(max(want, self.spin_min_ns), self.spin_max_ns)
+            # never the whole period: the engine must still sleep (and let the others run)
+            self.spin_ns = min(max(want, self.spin_min_ns), self.spin_max_ns, int(0.8 * self.period_ns))

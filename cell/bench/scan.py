@@ -16,6 +16,7 @@ from dataclasses import replace
 from typing import Callable
 
 from cell.config.loader import Config, load_config
+from cell.config.timing import period_ms_arg, rt_priority_arg, with_overrides
 from cell.control.controller import Controller, Planner
 from cell.cycle import ScanEngine
 from cell.core.image import Command, CommandKind, InputImage, OutputImage
@@ -100,15 +101,17 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
 
     # the cell's own priorities (timing:), with --rt and --cpu in place of rt_priority and
     # cpu_affinity; no bus loops here (the plant is in process)
-    got = apply_priorities(replace(cfg.timing, rt_priority=rt, io_rt_priority=0, cpu_affinity=cpus), ())
+    timing = replace(with_overrides(cfg.timing, rt_priority=rt, scan_period_ms=period_ms), io_rt_priority=0,
+                     cpu_affinity=cpus)
+    got = apply_priorities(timing, ())
     notes = got["refused"]
     probe = LatenessProbe(watch={"vision stand-in": worker.pid} if worker is not None and worker.pid else {}) \
         if why else None
     engine = ScanEngine(int(period_ms * 1e6), read, step if empty else stepped, write,
                         window=max(1000, int(seconds * 1000 / period_ms)),
                         watchdog_ns=cfg.timing.watchdog_ms * 1_000_000, gc_slack_ns=int(cfg.timing.gc_slack_ms * 1e6),
-                        slack=None if empty else slack, probe=probe, spin_ns=int(cfg.timing.spin_us * 1e3),
-                                 spin_max_ns=spin_limit_ns(cfg.timing, got))
+                        slack=None if empty else slack, probe=probe, spin_ns=int(timing.spin_us * 1e3),
+                        spin_max_ns=spin_limit_ns(timing, got))
     why = None
     try:
         stats = engine.run(duration_ns=int(seconds * 1e9))
@@ -193,10 +196,10 @@ def main(args: argparse.Namespace) -> int:
 def register_bench(bench: argparse._SubParsersAction) -> None:
     p = bench.add_parser("scan", help="time the scan engine with the real step on this host")
     p.add_argument("--config", default="cell.yaml")
-    p.add_argument("--period-ms", type=float, default=2.0)
+    p.add_argument("--period-ms", type=period_ms_arg, default=2.0)
     p.add_argument("--seconds", type=float, default=30.0)
     p.add_argument("--load", action="store_true", help="run a CPU-bound process standing in for vision")
-    p.add_argument("--rt", type=int, default=0, help="SCHED_FIFO priority for the scan (0 = off)")
+    p.add_argument("--rt", type=rt_priority_arg, default=0, help="SCHED_FIFO priority for the scan (0 = off)")
     p.add_argument("--cpu", type=int, action="append", help="pin the scan to this CPU (repeatable)")
     p.add_argument("--targets", type=int, default=50)
     p.add_argument("--empty", action="store_true",

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from cell.config.loader import Config, load_config
+from cell.config.timing import period_ms_arg, rt_priority_arg
 
 
 def _spawn_sim(scenario: str, seed: int | None, truth: Path, log: Path) -> tuple[subprocess.Popen, dict[str, Any]]:
@@ -177,9 +178,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=120.0)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--recalibrate", action="store_true", help="calibrate again even if a valid file exists")
-    p.add_argument("--rt", type=int, default=None, metavar="PRIORITY",
+    p.add_argument("--rt", type=rt_priority_arg, default=None, metavar="PRIORITY",
                    help="the scan at SCHED_FIFO PRIORITY and the bus loops one below (timing.rt_priority)")
-    p.add_argument("--period-ms", type=float, default=None, help="the scan period (timing.scan_period_ms)")
+    p.add_argument("--period-ms", type=period_ms_arg, default=None,
+                   help="the scan period (timing.scan_period_ms)")
     p.add_argument("--why", action="store_true",
                    help="put each late scan down to its cause (step, cpu, gil, host) and show who used the CPU")
     p.add_argument("--json", action="store_true")

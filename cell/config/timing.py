@@ -60,6 +60,32 @@ def load(top: Section) -> Timing:
     return t
 
 
+def rt_priority_arg(text: str) -> int:
+    """``--rt`` on a command line: a SCHED_FIFO priority (argparse names the option on error)."""
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number 0..99 (a SCHED_FIFO priority), got {text!r}")
+    if not 0 <= v <= 99:
+        raise argparse.ArgumentTypeError(f"must be 0..99 (a SCHED_FIFO priority), got {v}")
+    return v
+
+
+def period_ms_arg(text: str) -> float:
+    """``--period-ms`` on a command line: the scan period, within ``timing.scan_period_ms``'s bounds."""
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of milliseconds, got {text!r}")
+    if not 0.5 <= v <= 100.0:
+        raise argparse.ArgumentTypeError(f"must be 0.5..100 ms (as timing.scan_period_ms), got {v:g}")
+    return v
+
+
 def with_overrides(t: Timing, *, rt_priority: int | None = None, scan_period_ms: float | None = None) -> Timing:
     """``t`` with a command line's ``--rt`` / ``--period-ms`` in place, the options that follow
     from them with it (the bus loops just below the scan, the spin within the period)."""

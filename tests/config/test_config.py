@@ -210,3 +210,16 @@ def test_command_line_timing_overrides_carry_what_follows_from_them() -> None:
     assert t.spin_us <= 200.0 and t.spin_max_us <= 600.0  # the spin stays inside the shorter period
     with pytest.raises(ValueError, match="--rt must be 0..99"):
         with_overrides(Timing(), rt_priority=120)
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["demo", "--rt", "120"], "argument --rt: must be 0..99"),
+    (["demo", "--rt", "high"], "argument --rt: must be a whole number"),
+    (["bench", "scan", "--period-ms", "0.1"], "argument --period-ms: must be 0.5..100 ms"),
+])
+def test_a_bad_timing_option_on_the_command_line_is_named(argv, words, capsys) -> None:
+    from cell.cli.main import build_parser
+
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(argv)
+    assert exc.value.code == 2 and words in capsys.readouterr().err
