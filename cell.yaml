@@ -117,6 +117,15 @@ paths:
   record: ""                 # set to a file to record every scan for replay
   socket: var/cell.sock      # the service uses /run/cell/cell.sock
 
+web:                         # the operator's page and /metrics for Prometheus (served by `cell run`)
+  enabled: true
+  host: 127.0.0.1            # this machine only; another address (the plant network port) only when written here
+  port: 8470
+  token_file: ""             # a file holding the operator token: without it the page is read-only
+  preview_fps: 4             # camera pictures per second to an open page (none while no page is open)
+  push_hz: 4                 # state updates per second to an open page
+  metrics: true              # http://host:port/metrics
+
 sim:
   scenario: paper-clean
   host: 127.0.0.1

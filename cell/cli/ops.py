@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from cell.service.guide import GUIDE_KEYS, STEP_TEXT, progress, touch_numbers, upstream_check
 from cell.service.client import ApiClient, ApiClientError, CellNotRunning, CellRefused, resolve_socket
 
 DEFAULT_CONFIG = "/etc/cell/cell.yaml"
@@ -204,56 +205,6 @@ def cmd_jog(args: argparse.Namespace, client: ApiClient) -> int:
 
 # ---------------------------------------------------------------- calibrate guide
 
-STEP_TEXT = {
-    "calibrate_1": ("Step 1 of 3 — camera.  Lay the board flat on the belt under the camera. "
-                    "Type c to capture a photo (move the board between photos for the intrinsics), "
-                    "n when done: the encoder count E0 is taken then, so leave the board where the "
-                    "last photo saw it."),
-    "calibrate_2": ("Step 2 of 3 — upstream line.  Run the belt (in `cell jog`: b, then space) until "
-                    "the board reaches the robot's upstream line; do not touch the board.  Jog the "
-                    "tool tip onto each corner marker and type its number 1–4; then n."),
-    "calibrate_3": ("Step 3 of 3 — downstream line.  Run the belt again until the board reaches the "
-                    "downstream line.  Touch marker 1 (and, better, 2–4 too) and type the numbers; "
-                    "then n to finish."),
-}
-GUIDE_KEYS = "keys: c capture · 1–4 touch marker · n next step · a abort · s status · q quit"
-
-
-def _touch_numbers(cal: Mapping[str, Any], key: str) -> list[int]:
-    touches = cal.get(key)
-    return sorted(int(k) for k in touches) if isinstance(touches, Mapping) else []
-
-
-def _progress(state: str, cal: Mapping[str, Any]) -> str:
-    if state == "calibrate_1":
-        return f"photos captured: {cal.get('captures', 0)}"
-    if state in ("calibrate_2", "calibrate_3"):
-        key = "upstream" if state == "calibrate_2" else "downstream"
-        done = _touch_numbers(cal, key)
-        todo = [n for n in (1, 2, 3, 4) if n not in done]
-        return f"{key} touches done: {done or 'none'}" + (f"; still to touch: {todo}" if todo else "")
-    return ""
-
-
-def upstream_check(cal: Mapping[str, Any]) -> list[str]:
-    """The board-geometry check of the four upstream touches; [] if all is well.
-
-    Run while the board is still at the upstream line, so a bad touch can be redone at once.
-    """
-    import numpy as np
-
-    from cell.calib.board import BoardSpec
-    from cell.calib.checks import check_touches
-    from cell.calib.solve import Touches
-
-    ups = cal.get("upstream") or {}
-    up = np.array([ups[str(n)]["robot"] for n in (1, 2, 3, 4)], dtype=float)
-    m = BoardSpec().marker_points()
-    t = Touches(m, up, m[:0], np.zeros((0, 3)), 0.0, 0.0, 0.0,
-                up_names=[f"touch {i}" for i in (1, 2, 3, 4)])
-    return check_touches(t).messages()
-
-
 def finish_calibration(result: Mapping[str, Any], out_path: Path, method: str,
                        write: Callable[[str], None]) -> int:
     """Write the touch log, check and solve it, show the residuals and what to redo."""
@@ -336,7 +287,7 @@ def calibrate_guide(client: ApiClient, inp: Any = None, out: Any = None, *,
         if ref.get("seq") != refusal_seq:
             refusal_seq = ref.get("seq")
             write(f"refused: {ref.get('reason')}")
-        view = (state, _progress(state, cal))
+        view = (state, progress(state, cal))
         if view != shown:
             if state != shown[0] and state in STEP_TEXT:
                 write(STEP_TEXT[state])
@@ -344,7 +295,7 @@ def calibrate_guide(client: ApiClient, inp: Any = None, out: Any = None, *,
             shown = view
             if view[1]:
                 write(view[1])
-        if state == "calibrate_2" and len(_touch_numbers(cal, "upstream")) == 4:
+        if state == "calibrate_2" and len(touch_numbers(cal, "upstream")) == 4:
             touches = json.dumps(cal.get("upstream"), sort_keys=True)
             if touches != checked:  # check each new set of four once
                 checked = touches
@@ -379,7 +330,7 @@ def calibrate_guide(client: ApiClient, inp: Any = None, out: Any = None, *,
                    "next": ("next", 0), "a": ("abort", 0), "abort": ("abort", 0),
                    **{str(i): ("touch", i) for i in (1, 2, 3, 4)}}
         if key not in actions:
-            write(_progress(state, cal) if key in ("", "s", "status", "?")
+            write(progress(state, cal) if key in ("", "s", "status", "?")
                   else f"unknown key {key!r}; {GUIDE_KEYS}")
             continue
         action, n = actions[key]

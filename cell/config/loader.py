@@ -23,6 +23,7 @@ from cell.config import policy as policy_section
 from cell.config import robot as robot_section
 from cell.config import sim as sim_section
 from cell.config import timing as timing_section
+from cell.config import web as web_section
 from cell.config import tools as tools_section
 from cell.config import vision as vision_section
 from cell.config.belt import Belt
@@ -38,6 +39,7 @@ from cell.config.recipes import CATEGORY_TOOLS, Recipe, load_recipes
 from cell.config.robot import Kinematics, Robot, Workspace
 from cell.config.sim import Sim
 from cell.config.timing import Timing
+from cell.config.web import Web
 from cell.config.tools import MAX_OPENING_MM, Tool, Tools
 from cell.config.vision import Vision
 
@@ -67,6 +69,7 @@ class Config:
     paths: Paths
     sim: Sim
     recipes: tuple[Recipe, ...] = field(default=())
+    web: Web = field(default_factory=lambda: Web(False, "127.0.0.1", 8470, None, 4.0, 4.0, True))
 
     @property
     def period_ns(self) -> int:
@@ -108,6 +111,7 @@ def load_config(path: Path | str = DEFAULT_CONFIG, *, with_recipes: bool = True,
     policy = policy_section.load(top, bins)
     paths = paths_section.load(top, base)
     sim = sim_section.load(top)
+    web = web_section.load(top, base)
     devices = devices_section.with_belt(devices, belt)
     top.finish()
     recipes: tuple[Recipe, ...] = ()
@@ -116,7 +120,7 @@ def load_config(path: Path | str = DEFAULT_CONFIG, *, with_recipes: bool = True,
     problems.raise_if_any()
     return Config(file=str(path), name=name, timing=timing, buses=buses, devices=devices, belt=belt,
                   lines=lines, robot=robot, tools=tools, bins=bins, vision=vision, policy=policy,
-                  paths=paths, sim=sim, recipes=recipes)
+                  paths=paths, sim=sim, recipes=recipes, web=web)
 
 
 def summary(cfg: Config) -> str:

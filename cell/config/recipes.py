@@ -4,7 +4,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Collection
+from typing import Collection, Mapping
 
 from cell.config.dsl import Problem, Problems, Section, open_file
 
@@ -83,9 +83,16 @@ def load(path: Path, s: Section) -> Recipe:
     return r
 
 
-def load_recipes(folder: Path, problems: Problems, bins: Collection[str] | None = None) -> tuple[Recipe, ...]:
-    """Every ``*.yaml`` in ``folder`` is one recipe; cross-checked against the bin names ``bins``."""
-    files = sorted(folder.glob("*.yaml")) if folder.is_dir() else []
+def load_recipes(folder: Path, problems: Problems, bins: Collection[str] | None = None,
+                 texts: Mapping[str, str] | None = None) -> tuple[Recipe, ...]:
+    """Every ``*.yaml`` in ``folder`` is one recipe; cross-checked against the bin names ``bins``.
+
+    ``texts`` (file name → text) stands in for files on disk, new or changed: an edit is
+    checked together with the other recipes before anything is written.
+    """
+    texts = texts or {}
+    on_disk = sorted(folder.glob("*.yaml")) if folder.is_dir() else []
+    files = sorted({*on_disk, *(folder / name for name in texts)})
     if not files:
         problems.items.append(Problem(str(folder), 1, 1, "recipes", "no recipe files (*.yaml) found in this folder"))
         return ()
@@ -93,7 +100,8 @@ def load_recipes(folder: Path, problems: Problems, bins: Collection[str] | None 
     owners: dict[str, str] = {}
     categories: dict[str, str] = {}
     for path in files:
-        s = open_file(path, problems, empty="write the recipe into it, or remove the file from the folder")
+        s = open_file(path, problems, texts.get(path.name),
+                      empty="write the recipe into it, or remove the file from the folder")
         if not s.valid:
             continue
         r = load(path, s)

@@ -582,6 +582,16 @@ class ApiServer:
         for srv in servers:
             await srv.wait_closed()
 
+    def serve(self, request: Mapping[str, Any]) -> concurrent.futures.Future[dict[str, Any]]:
+        """Serve one request as a local client's (the web page's commands: the same requests
+        the command line sends, the same answers); from any thread.  The caller has checked
+        who may send it."""
+        loop = self._loop
+        if loop is None or loop.is_closed() or self._thread is None:
+            raise ApiError("the control API is not running")
+        line = json.dumps(dict(request), default=to_jsonable).encode()
+        return asyncio.run_coroutine_threadsafe(self._serve_line(line, tcp=False), loop)
+
     # -- automatic recipe reloads (SIGHUP, file changes) ------------------------------
     def request_reload(self, source: str = "SIGHUP") -> None:
         """Ask for a recipe reload; safe from a signal handler and from any thread.
