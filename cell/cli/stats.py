@@ -6,18 +6,19 @@
 from __future__ import annotations
 
 import argparse
-import base64
 import csv
 import html
 import io
 import json
 import re
 import sys
+import textwrap
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from cell.service import charts as ch
 from cell.service import stats as st
 from cell.core.fileio import write_atomic, write_text_atomic
 
@@ -64,7 +65,7 @@ def _pct(v: float | None) -> str:
 
 def format_summary(s: st.Summary) -> str:
     lines = [
-        f"period     {_iso(s.since)} .. {_iso(s.until)}  ({s.hours * 60:.1f} min of records)",
+        f"period     {ch.period_text(s)}  ({s.hours * 60:.1f} min of records)",
         f"detected   {s.detected}    attempted {s.attempted}    succeeded {s.succeeded}",
         f"ω̄ (eq. 31) {_pct(s.omega_bar)}    success/attempt {_pct(s.success_rate)}    "
         f"η (eq. 32) {'-' if s.eta_per_hour is None else f'{s.eta_per_hour:.0f}'} per hour",
@@ -108,77 +109,111 @@ def cmd_stats(args: argparse.Namespace) -> int:
     return 0
 
 
-def render_figure(conn: Any, since: float | None = None, until: float | None = None):
-    """Matplotlib figure: success by category, throughput over time, failure reasons."""
+def _wrap_label(text: str, width: int = 32, lines: int = 2) -> str:
+    """A category or failure reason for a matplotlib axis: wrapped, then cut with an ellipsis
+    (the text report lists the full reasons)."""
+    parts = textwrap.wrap(text, width) or [""]
+    if len(parts) > lines:
+        parts = parts[:lines - 1] + [textwrap.shorten(" ".join(parts[lines - 1:]), width, placeholder="…")]
+    return "\n".join(parts).replace("$", r"\$")  # a $ would start matplotlib's math text
+
+
+def render_figure(conn: Any, since: float | None = None, until: float | None = None) -> tuple[Any, st.Summary]:
+    """Matplotlib figure (for ``--out FILE.png``): success by category, throughput over time,
+    failure reasons; one sub-figure each, so long reasons do not narrow the other plots."""
     import matplotlib
 
     matplotlib.use("Agg")
+    import matplotlib.dates as mdates
     import matplotlib.pyplot as plt
 
-    summ = st.summarize(conn, since, until)
-    fig, axes = plt.subplots(3, 1, figsize=(9, 11))
-    ax = axes[0]
+    with ch.read_snapshot(conn):
+        summ = st.summarize(conn, since, until)
+        bin_s = ch.throughput_bin_s(summ.hours)
+        tp = st.throughput(conn, bin_s, since, until)
+    blue, red = ch.BLUE, ch.VERMILLION
+    fig = plt.figure(figsize=(9, 12), layout="constrained")
+    fig.suptitle(f"Sorting report, {ch.period_text(summ)}", fontsize=13)
+    top, mid, bottom = fig.subfigures(3, 1, height_ratios=(1.0, 1.0, 1.1))
+    ax = top.subplots()
     cats = [c.category for c in summ.categories]
     xs = range(len(cats))
-    ax.bar([x - 0.2 for x in xs], [100 * (c.omega or 0) for c in summ.categories], 0.4,
-           label="ω_i = G/N (detected)")
-    ax.bar([x + 0.2 for x in xs], [100 * (c.success_rate or 0) for c in summ.categories], 0.4,
-           label="G / attempted")
-    ax.set_xticks(list(xs), cats)
-    plt.setp(ax.get_xticklabels(), rotation=20, ha="right")
-    ax.set_ylim(0, 105)
+    for dx, vals, colour, label in ((-0.2, [c.omega for c in summ.categories], blue, "ω_i = G/N (detected)"),
+                                    (0.2, [c.success_rate for c in summ.categories], red, "G / attempted")):
+        bars = ax.bar([x + dx for x in xs], [100 * min(v or 0.0, 1.0) for v in vals], 0.4,
+                      color=colour, label=label)
+        ax.bar_label(bars, ["n/a" if v is None else f"{100 * v:.0f} %" for v in vals], fontsize=8)
+    ax.set_xticks(list(xs), [_wrap_label(c, 14) for c in cats])
+    ax.set_ylim(0, 112)
     ax.set_ylabel("%")
-    ax.set_title(f"Success by category (ω̄ {_pct(summ.omega_bar).strip()})")
-    ax.legend(loc="lower right")
-    ax = axes[1]
-    span = summ.hours * 3600.0
-    # about 20 bins over the period, on a round size
-    bin_s = next((b for b in (10.0, 30.0, 60.0, 300.0, 600.0, 1800.0, 3600.0)
-                  if span / b <= 24), 86400.0)
-    tp = st.throughput(conn, bin_s, since, until)
-    if tp:
+    ax.set_title(f"Success by category: ω̄ {_pct(summ.omega_bar).strip()}, "
+                 f"η {ch.rate_text(summ.eta_per_hour)}/h")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the plot: never over a bar
+    ax = mid.subplots()
+    if tp and any(n for _, _, n in tp):
         t = [datetime.fromtimestamp(b + bin_s / 2) for b, _, _ in tp]
-        ax.plot(t, [g * 3600.0 / bin_s for _, g, _ in tp], marker="o", label="successful")
-        ax.plot(t, [n * 3600.0 / bin_s for _, _, n in tp], marker=".", alpha=0.6,
-                label="attempted")
-        ax.legend()
-        plt.setp(ax.get_xticklabels(), rotation=20, ha="right")
+        ax.plot(t, [g * 3600.0 / bin_s for _, g, _ in tp], marker="o", color=blue, label="successful")
+        ax.plot(t, [n * 3600.0 / bin_s for _, _, n in tp], marker="s", ls="--", color=red, label="attempted")
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        loc = mdates.AutoDateLocator()
+        ax.xaxis.set_major_locator(loc)
+        ax.xaxis.set_major_formatter(mdates.ConciseDateFormatter(loc))
+    else:
+        ax.text(0.5, 0.5, "no picks in this period", ha="center", va="center", transform=ax.transAxes)
+    ax.set_ylim(bottom=0)
     ax.set_ylabel("picks per hour")
-    eta = "-" if summ.eta_per_hour is None else f"{summ.eta_per_hour:.0f}"
-    size = f"{bin_s:.0f} s" if bin_s < 60 else f"{bin_s / 60:.0f} min"
-    ax.set_title(f"Throughput over time ({size} bins, first and last partial; η {eta}/h)")
-    ax = axes[2]
+    ax.set_title(f"Throughput ({ch.bin_text(bin_s)} bins), η {ch.rate_text(summ.eta_per_hour)}/h")
+    ax = bottom.subplots()
     reasons = list(summ.reasons.items())[:10]
     if reasons:
-        ax.barh([r[0][:60] for r in reasons][::-1], [r[1] for r in reasons][::-1])
+        ax.barh([_wrap_label(r[0]) for r in reasons][::-1], [r[1] for r in reasons][::-1], color=red)
+        ax.tick_params(axis="y", labelsize=8)
     else:
-        ax.text(0.5, 0.5, "no failures", ha="center", va="center", transform=ax.transAxes)
+        ax.text(0.5, 0.5, "no failed picks", ha="center", va="center", transform=ax.transAxes)
     ax.set_title("Failure reasons")
     ax.set_xlabel("picks")
-    fig.tight_layout()
     return fig, summ
+
+
+_CSS = ("body{font-family:system-ui,-apple-system,'Segoe UI',Roboto,'DejaVu Sans',Arial,sans-serif;"
+        "color:#1a1a1a;max-width:64em;margin:0 auto;padding:0 1em 2em}"
+        "figure{margin:1.5em 0}figure svg{display:block;width:100%;height:auto}"
+        "pre{background:#f4f4f4;padding:1em;overflow-x:auto}"
+        "@media print{figure{break-inside:avoid}}")
+
+
+def report_html(db: Path, summ: st.Summary, svgs: dict[str, str], generated: float | None = None) -> str:
+    """The HTML report: period, the charts one per full-width row, the text summary."""
+    period = html.escape(ch.period_text(summ))
+    figures = "".join(f'<figure class="chart" id="chart-{html.escape(k)}">{svg}</figure>' for k, svg in svgs.items())
+    return ("<!doctype html>\n<html lang='en'><head><meta charset='utf-8'>"
+            "<meta name='viewport' content='width=device-width, initial-scale=1'>"
+            f"<title>Sorting report, {period}</title><style>{_CSS}</style></head><body>"
+            f"<h1>Sorting report</h1><p class='period'>Period: <strong>{period}</strong> · "
+            f"database {html.escape(str(db))} · generated "
+            f"{html.escape(_iso(time.time() if generated is None else generated))}</p>"
+            f"{figures}<h2>Summary</h2><pre>{html.escape(format_summary(summ))}</pre></body></html>\n")
 
 
 def write_report(db: Path, out: Path, since: float | None = None,
                  until: float | None = None) -> None:
-    import matplotlib.pyplot as plt
-
-    fig, summ = st.read(db, lambda conn: render_figure(conn, since, until))
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
+    """``.png``: the matplotlib figure; else an HTML page with the SVG charts inline."""
     if out.suffix.lower() == ".png":
+        import matplotlib.pyplot as plt
+
+        fig, _ = st.read(db, lambda conn: render_figure(conn, since, until))
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=100)
+        plt.close(fig)
         write_atomic(out, lambda f: f.write(buf.getvalue()))
-    else:
-        png = base64.b64encode(buf.getvalue()).decode()
-        write_text_atomic(out, (
-            "<!doctype html><meta charset='utf-8'><title>cell report</title>"
-            "<style>body{font-family:sans-serif;max-width:60em;margin:auto}"
-            "pre{background:#f4f4f4;padding:1em}</style>"
-            f"<h1>Sorting report</h1><p>database {html.escape(str(db))}, "
-            f"generated {html.escape(_iso(time.time()))}</p>"
-            f"<pre>{html.escape(format_summary(summ))}</pre>"
-            f"<img alt='report' src='data:image/png;base64,{png}'>"))
+        return
+
+    def gather(conn: Any) -> tuple[st.Summary, dict[str, str]]:
+        with ch.read_snapshot(conn):  # the text and the charts from the same records
+            return st.summarize(conn, since, until), ch.charts(conn, since, until)
+
+    summ, svgs = st.read(db, gather)
+    write_text_atomic(out, report_html(db, summ, svgs))
 
 
 def cmd_report(args: argparse.Namespace) -> int:

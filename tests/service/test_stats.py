@@ -201,5 +201,5 @@ def test_cli_report_png_and_html(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert cell_main(["report", "--db", str(tmp_path / "s.db"), "--out", str(page)]) == 0
     text = page.read_text()
-    assert "data:image/png;base64," in text and "plastic" in text
+    assert text.count("<svg") == 3 and "plastic" in text  # the charts inline, as SVG
     assert cell_main(["report", "--db", str(tmp_path / "s.db"), "--out", "x.pdf"]) == 2
