@@ -55,7 +55,9 @@ def build_vision(cfg: Config, calibration: Any, source_spec: str) -> Any:
                         detector_factory=functools.partial(make_detector, cfg.vision.detector,
                                                            cfg.vision.model, cfg.vision.labels,
                                                            cfg.vision.threads),
-                        pixel_to_plane=plane, filter=fcfg, threads=cfg.vision.threads, nice=cfg.vision.nice)
+                        pixel_to_plane=plane, filter=fcfg, threads=cfg.vision.threads, nice=cfg.vision.nice,
+                        # pictures for an open web page (made only while one asks for them)
+                        preview_fps=cfg.web.preview_fps if cfg.web.enabled else 0.0)
     return VisionSupervisor(wcfg, SupervisorConfig())
 
 

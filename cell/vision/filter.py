@@ -129,6 +129,9 @@ class TargetFilter:
         self._tracks: list[_Track] = []
         self._next_id = 1
         self.rejected: dict[str, int] = {}
+        # the latest frame's raw detections (by id()) → the object they were merged into, for a
+        # display that marks what the cell tracks; rejected ones are absent
+        self.frame_tracks: dict[int, int] = {}
 
     # -- belt motion ---------------------------------------------------------------
     def set_speed(self, speed_mm_s: float) -> None:
@@ -197,6 +200,7 @@ class TargetFilter:
                image_shape: tuple[int, ...]) -> list[Detection]:
         """Take one frame's detections; return the objects to send now."""
         shape = (int(image_shape[0]), int(image_shape[1]))
+        self.frame_tracks = {}
         views = []
         for d in raws:
             v = self._accept(d, shape)
@@ -226,6 +230,7 @@ class TargetFilter:
             if dt > 0:
                 moves.append(((v.x - tr.x) / dt, (v.y - tr.y) / dt))
             self._add_view(tr, v)
+            self.frame_tracks[id(v.raw)] = tr.tid
         if moves and not self._v_known:
             # Median of this frame's object motions, smoothed: robust to one bad match.
             mv = np.median(np.array(moves), axis=0)
@@ -243,12 +248,14 @@ class TargetFilter:
                     used_t.add(host)
                     if self._similar(tr.best, v):
                         self._add_view(tr, v)
+                        self.frame_tracks[id(v.raw)] = tr.tid
                     else:
                         self._reject("fragment")
                     continue
                 tr = _Track(self._next_id, v.x, v.y, v.t_ns, v)
                 self._next_id += 1
                 self._add_view(tr, v)
+                self.frame_tracks[id(v.raw)] = tr.tid
                 self._tracks.append(tr)
         out: list[Detection] = []
         keep: list[_Track] = []

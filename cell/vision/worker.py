@@ -14,6 +14,10 @@ and ``snapshot()`` in the scan's read phase never block.
 The worker places nothing on the belt: detections carry their exposure time and the scan
 looks up the encoder at that time.  The belt speed (mm/s) is only used to merge views of
 one object across frames; the cell may update it live (``set_belt_speed``).
+
+Preview (``cell.vision.preview``): while a viewer asks (``request_preview``) the worker also
+leaves a downscaled JPEG of some frames with their detections in shared memory, which
+``preview()`` reads without blocking.
 """
 from __future__ import annotations
 
@@ -32,6 +36,7 @@ from cell.core.image import Detection, Health, VisionIn
 from cell.vision.detector import Detector
 from cell.vision.filter import FilterConfig, PixelToPlane, TargetFilter
 from cell.vision.frame import FrameSource
+from cell.vision.preview import Preview, PreviewShm, PreviewStats, PreviewWriter
 
 # Shared counters (multiprocessing.Array of int64), indices:
 HB, FRAMES, DROPS, SENT, LAST_EXPOSURE, STARTED, LAST_FRAME = range(7)
@@ -57,6 +62,9 @@ class WorkerConfig:
     idle_sleep_s: float = 0.005  # when the source has no frame yet
     nice: int = 10  # the worker yields the CPU to the scan and the bus loops (vision.nice)
     threads: int = 1  # OpenCV threads in the worker
+    preview_fps: float = 4.0  # most previews a second while one is requested; 0: never
+    preview_max_px: int = 800  # the preview JPEG's longest side
+    preview_quality: int = 75  # JPEG quality (lowered when a frame does not fit the block)
 
 
 def _put_drop_oldest(q: mp.Queue, item: tuple[Detection, ...], shared) -> None:
@@ -91,7 +99,8 @@ def _die_with_parent() -> None:
         pass  # not Linux: the loop's parent check still ends the worker
 
 
-def worker_main(cfg: WorkerConfig, q: mp.Queue, shared, err, speed, stop) -> None:
+def worker_main(cfg: WorkerConfig, q: mp.Queue, shared, err, speed, stop,
+                preview: PreviewShm | None = None) -> None:
     """Process entry point: runs until ``stop`` is set or the source is exhausted."""
     parent = os.getppid()
     _die_with_parent()
@@ -107,6 +116,8 @@ def worker_main(cfg: WorkerConfig, q: mp.Queue, shared, err, speed, stop) -> Non
         source = cfg.source_factory()
         detector = cfg.detector_factory()
         filt = TargetFilter(cfg.filter, cfg.pixel_to_plane)
+        pv = (PreviewWriter(preview, cfg.preview_fps, cfg.preview_max_px, cfg.preview_quality)
+              if preview is not None else None)
         shared[STARTED] = time.monotonic_ns()
         last_speed = math.nan
         while not stop.is_set():
@@ -129,6 +140,8 @@ def worker_main(cfg: WorkerConfig, q: mp.Queue, shared, err, speed, stop) -> Non
             if dets:
                 _put_drop_oldest(q, tuple(dets), shared)
                 shared[SENT] += len(dets)
+            if pv is not None:  # after the detections went out: a preview never delays them
+                pv.offer(frame, raws, dets, filt.frame_tracks)
         source.close()
     except BaseException as e:  # the supervisor reports it and restarts the worker
         msg = f"{type(e).__name__}: {e}"
@@ -159,6 +172,9 @@ class VisionSupervisor:
         self._speed = self._ctx.Value("d", math.nan if cfg.filter.belt_speed_mm_s is None
                                       else float(cfg.filter.belt_speed_mm_s), lock=False)
         self._stop_evt = self._ctx.Event()
+        self._pv = PreviewShm(self._ctx)
+        self._pv_last: Preview | None = None  # what preview() gave last, reused while current
+        self._pv_floor = 0  # every preview of the current worker life has a larger seq
         self._q: mp.Queue | None = None
         self._proc = None
         self._buf: collections.deque[Detection] = collections.deque()
@@ -212,6 +228,29 @@ class VisionSupervisor:
         """Belt speed for merging (mm/s, from the encoder); read by the worker per frame."""
         self._speed.value = float(mm_s)
 
+    # -- preview (web page threads; never the scan) -------------------------------------
+    def request_preview(self, now_ns: int | None = None) -> None:
+        """Someone watches: the worker makes previews until this is ~2 s old (monotonic ns)."""
+        self._pv.request(now_ns)
+
+    def preview(self) -> Preview | None:
+        """The latest preview, or None (none yet in this worker life, or the worker is down).
+
+        Non-blocking (copies at most a few hundred KiB); safe from any thread but the scan's.
+        """
+        if not self._alive:
+            return None
+        last = self._pv_last
+        if last is not None and last.seq <= self._pv_floor:
+            last = None  # from before a restart
+        got = self._pv.read(last)
+        self._pv_last = got
+        return got
+
+    def preview_stats(self) -> PreviewStats:
+        """Previews produced, skipped (too large) and failed, over all worker lives."""
+        return self._pv.stats()
+
     # -- the scan's read phase (non-blocking) -------------------------------------------
     def drain(self) -> tuple[Detection, ...]:
         with self._lock:
@@ -241,11 +280,14 @@ class VisionSupervisor:
         for i in range(N_SHARED):
             sh[i] = 0
         self._err.value = b""
+        self._pv_floor = self._pv.reset()  # a killed worker may have left a write half done
+        self._pv_last = None
         self._stop_evt.clear()
         self._q = self._ctx.Queue(self.cfg.queue_size)
         self._proc = self._ctx.Process(
             target=worker_main, name="cell-vision",
-            args=(self.cfg, self._q, sh, self._err, self._speed, self._stop_evt), daemon=True)
+            args=(self.cfg, self._q, sh, self._err, self._speed, self._stop_evt, self._pv),
+            daemon=True)
         self._proc.start()
         self._started_ns = time.monotonic_ns()
         self._alive = True

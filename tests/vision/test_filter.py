@@ -256,3 +256,21 @@ def test_belt_along_image_v_turned_camera():
     frames, true_pos = magnified_views(box_v, N, 48.0, 50.0, -150.0)
     d = the_object_where_it_is(run(f, frames + [[]] * 20), true_pos)
     assert d.angle_deg == pytest.approx(0.0, abs=0.5)  # grasp axis along the belt
+
+
+def test_each_frame_says_which_object_each_detection_joined():
+    f = TargetFilter(FilterConfig(belt_speed_mm_s=100.0, min_hits=2, emit="confirm"), p2p)
+    sent = []
+    for i in range(4):
+        a, b = box_at(60 + 10 * i, 100), box_at(60 + 10 * i, 250, label="carton")
+        off = box_at(60 + 10 * i, 150, conf=0.01)  # below the confidence floor: joins nothing
+        sent += f.update([a, b, off], (i + 1) * DT, SHAPE)
+        ids = f.frame_tracks
+        assert set(ids) == {id(a), id(b)} and ids[id(a)] != ids[id(b)]
+        if i == 0:
+            first = (ids[id(a)], ids[id(b)])
+        assert (ids[id(a)], ids[id(b)]) == first  # the same objects, frame after frame
+    # what the cell tracks carries the same number (Detection.track_id → Target.track_id)
+    assert {d.track_id for d in sent} == set(first)
+    f.update([], 5 * DT, SHAPE)
+    assert f.frame_tracks == {}
