@@ -77,10 +77,20 @@ def cmd_run(args: argparse.Namespace) -> int:
             rt.add_slack_hook(lambda _left: plant.service())  # the simulator's work beside the scan
     # a 5 ms GIL switch interval would let a busy API or driver thread delay a scan
     writer = _stats_writer(cfg, rt)
-    ops = None
+    ops = page = None
     if not args.no_api:
         from cell.service.api import attach_ops
         ops = attach_ops(rt, cfg, on_reload=lambda recipes: _stage_recipes(rt, recipes), statistics=writer.status)
+        from cell.service.web import WebStartError, attach_web
+        try:
+            page = attach_web(ops, rt, cfg)
+        except WebStartError as e:
+            ops.close()
+            writer.close()
+            print(f"cell run: {e}", file=sys.stderr)
+            return 1
+        if page is not None:
+            print(f"cell run: the operator's page is at {page.url}", file=sys.stderr)
     if args.start:
         wait_ready = getattr(rt.io, "wait_ready", None)
         if wait_ready is not None and not wait_ready(30.0):  # (the start names what is missing)
@@ -89,6 +99,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         stats = rt.run(duration_s=args.seconds)
     finally:
+        if page is not None:
+            page.stop()
         if ops is not None:
             ops.close()
         writer.close()
