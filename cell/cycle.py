@@ -112,12 +112,21 @@ class RollingStats:
     def snapshot(self, all_time_max: bool = True) -> ScanStatistics:
         k = min(self.n, self.window)
 
+        # one sort per series, on the integers (faster than numpy's percentile or a multi-point
+        # partition): each numpy call holds the interpreter lock, and the status is read from
+        # other threads while the scan runs
+        ranks = np.array([50.0, 99.0, 99.9]) / 100.0 * (k - 1) if k else np.zeros(3)
+        lo = np.floor(ranks).astype(np.intp)
+        hi = np.minimum(lo + 1, max(k - 1, 0))
+        frac = ranks - lo
+
         def pct(a: np.ndarray, mx: int) -> Percentiles:
             if k == 0:
                 return Percentiles(0.0, 0.0, 0.0, 0.0)
-            v = a[:k] / 1e3
-            p = np.percentile(v, [50, 99, 99.9])
-            return Percentiles(float(p[0]), float(p[1]), float(p[2]), float(mx / 1e3 if all_time_max else v.max()))
+            srt = np.sort(a[:k])
+            p = (srt[lo] * (1.0 - frac) + srt[hi] * frac) / 1e3  # numpy's default (linear) percentile
+            top = mx if all_time_max else int(srt[k - 1])
+            return Percentiles(float(p[0]), float(p[1]), float(p[2]), float(top / 1e3))
 
         total = self.n + self.overruns
         return ScanStatistics(

@@ -49,7 +49,7 @@ def make_planner(cfg: Config, n_targets: int) -> Planner:
 
 def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt: int = 0,
                    cpus: tuple[int, ...] = (), targets: int = 50, empty: bool = False,
-                   why: bool = False) -> dict[str, object]:
+                   why: bool = False, page: bool = False) -> dict[str, object]:
     """``empty``: the engine with a step that does nothing — the host's own floor (what its
     scheduler and hypervisor alone cost in lateness and overruns)."""
     planner = make_planner(cfg, targets)
@@ -113,12 +113,19 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
                         slack=None if empty else slack, probe=probe, spin_ns=int(timing.spin_us * 1e3),
                         spin_max_ns=spin_limit_ns(timing, got))
     why = None
+    watcher = None
+    if page and not empty:
+        from cell.bench.scan_page import PageWatcher
+
+        watcher = PageWatcher(cfg, ctl, engine, lambda: last_in[0])
     try:
         stats = engine.run(duration_ns=int(seconds * 1e9))
         if probe is not None:  # before the stand-in stops: its CPU time is read from its tasks
             why = probe.report().as_dict()
             probe.close()
     finally:
+        if watcher is not None:
+            watcher.close()
         stop.set()
         if worker is not None:
             worker.join(timeout=2.0)
@@ -133,7 +140,25 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
               "planning": planning.summary() if planning is not None else None})
     if why is not None:
         d["why"] = why
+    if watcher is not None:
+        d["page"] = watcher.summary()
     return d
+
+
+def run_with_page(cfg: Config, period_ms: float, seconds: float, load: bool, rt: int = 0,
+                  cpus: tuple[int, ...] = (), targets: int = 50, why: bool = False) -> dict[str, object]:
+    """The cell's step without and with the operator's page open in a browser, alternated in
+    four quarters (without, with, without, with) so a drift of the host falls on both; the two
+    runs of each kind show the noise a difference is read against."""
+    runs = [run_scan_bench(cfg, period_ms, seconds / 4.0, load, rt, cpus, targets, why=why, page=bool(i % 2))
+            for i in range(4)]
+    without, with_page = runs[0::2], runs[1::2]
+
+    def fig(d: dict[str, object]) -> dict[str, float]:
+        return {"lateness_p99_us": d["lateness_us"]["p99"], "scan_p99_us": d["scan_us"]["p99"],  # type: ignore[index]
+                "overrun_rate": float(d["overrun_rate"])}  # type: ignore[arg-type]
+    return {"without": without, "with_page": with_page,
+            "figures": {"without": [fig(d) for d in without], "with_page": [fig(d) for d in with_page]}}
 
 
 def run_with_floor(cfg: Config, period_ms: float, seconds: float, load: bool, rt: int = 0,
@@ -174,6 +199,21 @@ def _print(d: dict[str, object], title: str) -> None:
 def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     cpus = tuple(args.cpu or ())
+    if args.page:
+        got = run_with_page(cfg, args.period_ms, args.seconds, args.load, args.rt, cpus, args.targets, args.why)
+        if args.json:
+            print(json.dumps(got))
+            return 0
+        for i, (a, b) in enumerate(zip(got["without"], got["with_page"])):  # type: ignore[call-overload]
+            _print(a, f"the cell's step, no page (quarter {2 * i + 1})")
+            _print(b, f"the cell's step, page open (quarter {2 * i + 2})")
+            pg = b["page"]
+            print(f"  page: {pg['browser']}, open {pg['page_open']}, {pg['metrics_scrapes']} /metrics scrapes")
+        f = got["figures"]  # type: ignore[index]
+        for key in ("lateness_p99_us", "scan_p99_us", "overrun_rate"):
+            print(f"  {key:<16} without {', '.join(f'{x[key]:.4g}' for x in f['without'])}   "
+                  f"with the page {', '.join(f'{x[key]:.4g}' for x in f['with_page'])}")
+        return 0
     if args.empty or args.no_floor:
         d = run_scan_bench(cfg, args.period_ms, args.seconds, args.load, args.rt, cpus, args.targets, args.empty,
                            args.why)
@@ -208,5 +248,8 @@ def register_bench(bench: argparse._SubParsersAction) -> None:
                    help="only the cell's step (by default the host's floor runs first, half the time each)")
     p.add_argument("--why", action="store_true",
                    help="put each late scan down to its cause (step, cpu, gil, host) from the kernel's accounting")
+    p.add_argument("--page", action="store_true",
+                   help="the operator's page open in a headless Chromium (and /metrics scraped) in the 2nd and "
+                        "4th quarter of the time, none in the 1st and 3rd: its cost on the scan, against the noise")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=main)

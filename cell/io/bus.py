@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
+from cell.core.quiet import wait_out_of_scan
 from cell.io.modbus import BusSpec, ModbusLink, Reply, ReplyKind
 
 
@@ -221,17 +222,8 @@ class Bus:
         """Wait for the end of the scan's window if a transaction started now would run into it
         (not on a line so slow that no transaction fits between two windows: a serial line at
         low baud spends its transactions waiting on the wire, without the lock)."""
-        q = self.quiet
-        if q is None:
-            return
-        start, end, period = q()
-        txn = self._txn_ns
-        if txn + (end - start) > 0.8 * period:
-            return
-        now = time.monotonic_ns()
-        if start - txn < now < end:
+        if wait_out_of_scan(self.quiet, self._txn_ns, lambda s: self._stop.wait(s)):
             self.stats.quiet_waits += 1
-            self._stop.wait((end - now) / 1e9)
 
     def _wait(self, seconds: float) -> None:
         self._wake.wait(seconds)

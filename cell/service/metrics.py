@@ -30,6 +30,7 @@ from prometheus_client.utils import floatToGoString
 
 from cell.core.image import Health
 from cell.core.log import get_logger
+from cell.core.quiet import wait_out_of_scan
 from cell.fsm.cell_machine import CellState, FaultReason
 from cell.service.status import CellStatus
 
@@ -172,12 +173,7 @@ class CellMetrics:
 
     def _keep_out_of_scan(self) -> None:
         # the fold holds the interpreter lock; do not start it just before a scan's deadline
-        if self._quiet is None:
-            return
-        start, end, _ = self._quiet()
-        now = time.monotonic_ns()
-        if start < now < end:
-            time.sleep((end - now) / 1e9)
+        wait_out_of_scan(self._quiet)
 
     # -- the event stream ------------------------------------------------------------------------
     def on_event(self, ev: Any) -> None:

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any, Awaitable, Callable, Mapping
 from aiohttp import web
 
 from cell.core.log import get_logger
+from cell.core.quiet import QuietWindow, wait_out_of_scan
 from cell.service.api import ApiError, ApiServer, ApiStartError, read_token, to_jsonable
 from cell.service.guide import GUIDE_KEYS, STEP_TEXT, progress, touch_numbers, upstream_check
 
@@ -65,6 +66,7 @@ class Sources:
     vision: Any = None  # VisionSupervisor: request_preview(), preview()
     metrics: Any = None  # CellMetrics: fold(), render()
     board_png: Callable[[], bytes] | None = None
+    quiet: QuietWindow | None = None  # ScanEngine.quiet_window: a status is built between scans
 
 
 class WebServer:
@@ -88,6 +90,7 @@ class WebServer:
         self._viewers = 0
         self._feed = _Feed()
         self._board: bytes | None = None
+        self._snapshot_ns = 300_000  # what building the page's state takes here (running mean)
 
     # -- lifecycle -------------------------------------------------------------------
     def start(self) -> "WebServer":
@@ -108,6 +111,11 @@ class WebServer:
         self.log.info("web.serving", url=self.url, operator_token=self._token != b"",
                       metrics=self.opt.metrics)
         return self
+
+    @property
+    def viewers(self) -> int:
+        """Pages open now (pushed streams)."""
+        return self._viewers
 
     @property
     def url(self) -> str:
@@ -270,12 +278,18 @@ class WebServer:
 
     # -- state -------------------------------------------------------------------------
     def snapshot(self) -> dict[str, Any]:
-        """The state the page shows: the API's status, the tracked targets, the guide's words."""
+        """The state the page shows: the API's status, the tracked targets, the guide's words.
+
+        Built right after a scan, not into the next one: it holds the interpreter lock for a
+        few hundred µs (statistics, the target table, JSON)."""
+        wait_out_of_scan(self.src.quiet, self._snapshot_ns)
+        t0 = time.monotonic_ns()
         st = self.src.handler.status()
         belt = self.src.belt() if self.src.belt is not None else None
         st["belt_view"] = belt.as_dict() if belt is not None else None
         st["guide"] = _guide(st)
         st["cell"] = {"name": self.cfg.name, "config": self.cfg.file}
+        self._snapshot_ns += (time.monotonic_ns() - t0 - self._snapshot_ns) // 8
         return st
 
     async def _status(self, request: web.Request) -> web.Response:
@@ -506,7 +520,8 @@ def attach_web(ops: Any, rt: CellRuntime, cfg: Config) -> WebServer | None:
         rt.sink.handlers.append(metrics.on_event)
     sources = Sources(handler=ops.handler, api=ops.server,
                       belt=lambda: belt_view(planner, time.monotonic_ns()),
-                      vision=getattr(rt.io, "vision", None), metrics=metrics, board_png=board_png)
+                      vision=getattr(rt.io, "vision", None), metrics=metrics, board_png=board_png,
+                      quiet=rt.engine.quiet_window)
     return WebServer(cfg, sources).start()
 
 

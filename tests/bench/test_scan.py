@@ -33,3 +33,18 @@ def test_one_invocation_reports_the_cell_beside_the_hosts_floor(capsys):
     assert main(["bench", "scan", "--seconds", "1", "--targets", "10"]) == 0
     text = capsys.readouterr().out
     assert "host floor" in text and "the cell's step" in text and "against the floor" in text
+
+
+def test_the_page_run_serves_the_benchs_engine_and_alternates(monkeypatch):
+    from cell.bench import scan_page
+    from cell.bench.scan import run_with_page
+
+    monkeypatch.setattr(scan_page.shutil, "which", lambda name: None)  # no browser: served and scraped only
+    got = run_with_page(load_config(), 2.0, 6.0, False, targets=10)
+    assert [("page" in d) for d in (got["without"][0], got["with_page"][0], got["without"][1], got["with_page"][1])] \
+        == [False, True, False, True]
+    for d in got["with_page"]:
+        assert d["page"]["metrics_scrapes"] >= 1 and d["page"]["scrape_errors"] == 0
+        assert d["page"]["page_open"] is False and "not installed" in d["page"]["browser"]
+        assert d["cycles"] > 500 and d["state"] == "run"
+    assert len(got["figures"]["without"]) == len(got["figures"]["with_page"]) == 2

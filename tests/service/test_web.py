@@ -215,3 +215,29 @@ def test_an_unreadable_token_file_is_a_named_error(short_tmp: Path, cell: OpsCel
     cfg = dataclasses.replace(cfg, web=dataclasses.replace(cfg.web, token_file=short_tmp / "missing.token"))
     with pytest.raises(WebStartError, match="web.token_file.*missing.token"):
         WebServer(cfg, Sources(handler=cell.handler, api=server)).start()
+
+
+def test_the_guided_calibration_goes_through_the_apis_commands(short_tmp: Path, cell: OpsCell,
+                                                             server: ApiServer) -> None:
+    from cell.service.guide import STEP_TEXT
+    from cell.service.web import board_png
+
+    srv = WebServer(_web_cfg(cell, short_tmp), Sources(handler=cell.handler, api=server,
+                                                       board_png=board_png)).start()
+    try:
+        h = Http(srv)
+        status, png, headers = h.ask("GET", "/api/board.png")
+        assert status == 200 and png[:8] == b"\x89PNG\r\n\x1a\n" and headers["Content-Type"] == "image/png"
+        h.login()
+        status, body, _ = h.ask("POST", "/api/command", {"cmd": "calibrate", "args": {"action": "begin"}})
+        assert status == 200 and body["ok"], body
+        wait_until(lambda: cell.state() == "calibrate_1", what="step 1")
+        st = h.ask("GET", "/api/status")[1]
+        assert st["guide"]["text"] == STEP_TEXT["calibrate_1"] and st["guide"]["progress"].startswith("photos captured")
+        status, body, _ = h.ask("POST", "/api/command", {"cmd": "calibrate", "args": {"action": "touch", "n": 9}})
+        assert status == 409 and not body["ok"] and "1..4" in body["error"], body  # the API's own check
+        status, body, _ = h.ask("POST", "/api/command", {"cmd": "calibrate", "args": {"action": "abort"}})
+        assert status == 200 and body["ok"], body
+        wait_until(lambda: cell.state() == "idle", what="the abort")
+    finally:
+        srv.stop()
