@@ -182,16 +182,16 @@ function drawCamera() {
       g.strokeStyle = colour;
       g.lineWidth = t.picking ? 4 : 3;
       g.stroke();
-      label(g, `T${t.id} ${t.state}${t.picking ? " ← picking" : ""}`, u + 12, v + 18, colour);
+      label(g, `T${t.id} ${t.state}${t.picking ? " ← picking" : ""}`, u + 12, v + 18, "#ffffff", colour);
       marked++;
     }
   }
   $("#camera-caption").textContent = `frame ${frame.seq} · ${shown} detections (dashed: passed over) · ${marked} tracked targets in view`;
 }
 
-function label(g, text, x, y, colour) {
+function label(g, text, x, y, colour, background) {
   const w = g.measureText(text).width;
-  g.fillStyle = "rgba(0,0,0,0.6)";
+  g.fillStyle = background || "rgba(0,0,0,0.6)";
   g.fillRect(x, y - 13, w + 6, 17);
   g.fillStyle = colour;
   g.fillText(text, x + 3, y);
