@@ -65,7 +65,8 @@ def _calibration(cfg: Config, scenario: Any, recalibrate: bool, log: Any) -> Non
 
 
 def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None = None,
-             recalibrate: bool = False, var: Path = Path("var"), why: bool = False) -> dict[str, Any]:
+             recalibrate: bool = False, var: Path = Path("var"), why: bool = False,
+             web: bool = False) -> dict[str, Any]:
     from cell.bench.lockstep import sim_config
     from cell.sim.scenario import load_scenario
     from cell.engine.live import build_live
@@ -100,8 +101,28 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
             if vpid:
                 watch["vision worker"] = vpid
             probe = rt.engine.probe = LatenessProbe(watch=watch)
+        ops = page = None
+        if web:  # the control API and the operator's page, as `cell run` serves them
+            from cell.cli.run import _stage_recipes
+            from cell.service.api import attach_ops
+            from cell.service.web import WebStartError, attach_web
+
+            ops = attach_ops(rt, cfg, on_reload=lambda recipes: _stage_recipes(rt, recipes),
+                             statistics=writer.status, sighup=False)
+            try:
+                page = attach_web(ops, rt, cfg)
+            except WebStartError as e:  # the demo runs on without its page
+                print(f"cell demo: {e}", flush=True)
+            if page is not None:
+                print(f"cell demo: watch it at {page.url}", flush=True)
         rt.submit(CommandKind.START)
-        stats = rt.run(duration_s=seconds, install_signals=True)
+        try:
+            stats = rt.run(duration_s=seconds, install_signals=True)
+        finally:
+            if page is not None:
+                page.stop()
+            if ops is not None:
+                ops.close()
         why_report = probe.report().as_dict() if probe is not None else None
         writer.close()
         status = cell_status(rt).as_dict()
@@ -146,7 +167,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         from cell.config.timing import with_overrides
 
         cfg = replace(cfg, timing=with_overrides(cfg.timing, rt_priority=args.rt, scan_period_ms=args.period_ms))
-    d = run_demo(cfg, args.scenario, args.seconds, args.seed, args.recalibrate, why=args.why)
+    d = run_demo(cfg, args.scenario, args.seconds, args.seed, args.recalibrate, why=args.why, web=args.web)
     if args.json:
         print(json.dumps(d, default=str))
         return 0
@@ -184,6 +205,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the scan period (timing.scan_period_ms)")
     p.add_argument("--why", action="store_true",
                    help="put each late scan down to its cause (step, cpu, gil, host) and show who used the CPU")
+    p.add_argument("--web", action="store_true",
+                   help="serve the operator's page (web: in cell.yaml) and the control API while it runs")
     p.add_argument("--json", action="store_true")
     p.add_argument("--log-level", default="warning")
     p.set_defaults(func=cmd_demo)

@@ -7,9 +7,7 @@ closed, and leave an intact statistics database.
 """
 from __future__ import annotations
 
-import json
 import re
-import shutil
 import signal
 import socket
 import sqlite3
@@ -21,7 +19,7 @@ from pathlib import Path
 
 from cell.service.client import ApiClient
 
-ROOT = Path(__file__).resolve().parents[2]
+from live_cell import start_sim, write_live_config
 
 
 def _robot_position(host: str, port: int) -> tuple[float, ...]:
@@ -35,30 +33,13 @@ def _robot_position(host: str, port: int) -> tuple[float, ...]:
 
 
 def test_sigterm_mid_pick_halts_closes_valve_and_keeps_the_database(tmp_path: Path) -> None:
-    from cell.bench.simcalib import run_sim_calibration
-    from cell.sim.scenario import load_scenario
-    from cell.calib.calfile import write_calibration
-
-    cal = run_sim_calibration(load_scenario("paper-clean"), 101)
-    write_calibration(tmp_path / "calibration.yaml", cal.calib)
-    sim = subprocess.Popen([sys.executable, "-m", "cell.cli.sim_live", "run", "--json", "--no-rtu",
-                            "--scenario", "paper-clean", "--robot-port", "0", "--modbus-port", "0",
-                            "--frame-port", "0"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    sim, addr = start_sim()
     run = None
     try:
-        addr = json.loads(sim.stdout.readline())
         rhost, rport = addr["robot"].rsplit(":", 1)
         mhost, mport = addr["modbus"].rsplit(":", 1)
-        fport = str(addr["frames"]).rsplit(":", 1)[1]
-        shutil.copytree(ROOT / "recipes", tmp_path / "recipes")
-        text = (ROOT / "cell.yaml").read_text()
-        for key, val in (("modbus_port", mport), ("robot_port", rport), ("frame_port", fport)):
-            text = re.sub(rf"  {key}: \d+", f"  {key}: {val}", text)
+        write_live_config(tmp_path, addr)
         sock = tmp_path / "cell.sock"
-        text = text.replace("socket: var/cell.sock", f"socket: {sock}")
-        text = text.replace("calibration: var/calibration.yaml", f"calibration: {tmp_path / 'calibration.yaml'}")
-        text = text.replace("stats_db: var/stats.db", f"stats_db: {tmp_path / 'stats.db'}")
-        (tmp_path / "cell.yaml").write_text(text)
         run = subprocess.Popen([sys.executable, "-m", "cell.cli.main", "run", "--sim", "--start",
                                 "--config", str(tmp_path / "cell.yaml")], stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL, cwd=tmp_path)

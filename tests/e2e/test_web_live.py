@@ -9,7 +9,6 @@ Screenshots go to ``$CELL_ARTIFACTS`` (default ``test-artifacts/``).
 """
 from __future__ import annotations
 
-import json
 import os
 import re
 import shutil
@@ -26,7 +25,7 @@ import pytest
 
 from cell.service.client import ApiClient
 
-ROOT = Path(__file__).resolve().parents[2]
+from live_cell import ROOT, start_sim, write_live_config
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 DRIVER = shutil.which("chromedriver")
 TOKEN = "web-operator-token-42"
@@ -60,35 +59,14 @@ def _wait(pred: Callable[[], Any], timeout: float, what: str) -> Any:
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
-    from cell.bench.simcalib import run_sim_calibration
-    from cell.calib.calfile import write_calibration
-    from cell.sim.scenario import load_scenario
-
     tmp = tmp_path_factory.mktemp("web")
-    cal = run_sim_calibration(load_scenario("paper-clean"), 101)
-    write_calibration(tmp / "calibration.yaml", cal.calib)
-    sim = subprocess.Popen([sys.executable, "-m", "cell.cli.sim_live", "run", "--json", "--no-rtu",
-                            "--scenario", "paper-clean", "--robot-port", "0", "--modbus-port", "0",
-                            "--frame-port", "0"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    sim, addr = start_sim()
     run = None
     try:
-        addr = json.loads(sim.stdout.readline())
-        mport = addr["modbus"].rsplit(":", 1)[1]
-        rport = addr["robot"].rsplit(":", 1)[1]
-        fport = str(addr["frames"]).rsplit(":", 1)[1]
-        shutil.copytree(ROOT / "recipes", tmp / "recipes")
         (tmp / "web.token").write_text(TOKEN + "\n")
         port = _free_port()
-        text = (ROOT / "cell.yaml").read_text()
-        for key, val in (("modbus_port", mport), ("robot_port", rport), ("frame_port", fport)):
-            text = re.sub(rf"  {key}: \d+", f"  {key}: {val}", text)
+        write_live_config(tmp, addr, web_port=port, token_file=tmp / "web.token")
         sock = tmp / "cell.sock"
-        text = text.replace("socket: var/cell.sock", f"socket: {sock}")
-        text = text.replace("calibration: var/calibration.yaml", f"calibration: {tmp / 'calibration.yaml'}")
-        text = text.replace("stats_db: var/stats.db", f"stats_db: {tmp / 'stats.db'}")
-        text = re.sub(r"  port: 8470", f"  port: {port}", text)
-        text = text.replace('token_file: ""', f"token_file: {tmp / 'web.token'}")
-        (tmp / "cell.yaml").write_text(text)
         run = subprocess.Popen([sys.executable, "-m", "cell.cli.main", "run", "--sim", "--config", str(tmp / "cell.yaml")],
                                stdout=subprocess.DEVNULL, stderr=open(tmp / "run.log", "w"), cwd=tmp)
         client = ApiClient(str(sock), timeout=2.0)
