@@ -4,18 +4,25 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-STEP_TEXT = {
+# The steps' words, with what the operator does to capture, touch and go on: keys at the
+# terminal, buttons on the page (the same commands either way).
+_STEPS = {
     "calibrate_1": ("Step 1 of 3 — camera.  Lay the board flat on the belt under the camera. "
-                    "Type c to capture a photo (move the board between photos for the intrinsics), "
-                    "n when done: the encoder count E0 is taken then, so leave the board where the "
+                    "{capture} to capture a photo (move the board between photos for the intrinsics), "
+                    "{next} when done: the encoder count E0 is taken then, so leave the board where the "
                     "last photo saw it."),
     "calibrate_2": ("Step 2 of 3 — upstream line.  Run the belt (in `cell jog`: b, then space) until "
                     "the board reaches the robot's upstream line; do not touch the board.  Jog the "
-                    "tool tip onto each corner marker and type its number 1–4; then n."),
+                    "tool tip onto each corner marker and {touch}; then {next}."),
     "calibrate_3": ("Step 3 of 3 — downstream line.  Run the belt again until the board reaches the "
-                    "downstream line.  Touch marker 1 (and, better, 2–4 too) and type the numbers; "
-                    "then n to finish."),
+                    "downstream line.  Touch marker 1 (and, better, 2–4 too) and {touch_each}; "
+                    "then {next} to finish."),
 }
+TERMINAL = {"capture": "Type c", "next": "n", "touch": "type its number 1–4", "touch_each": "type the numbers"}
+PAGE = {"capture": "Press Capture photo", "next": "press Next step", "touch": "press its Touch 1–4 button",
+        "touch_each": "press their Touch buttons"}
+STEP_TEXT = {state: text.format(**TERMINAL) for state, text in _STEPS.items()}
+PAGE_STEP_TEXT = {state: text.format(**PAGE) for state, text in _STEPS.items()}
 GUIDE_KEYS = "keys: c capture · 1–4 touch marker · n next step · a abort · s status · q quit"
 
 

@@ -219,7 +219,7 @@ def test_an_unreadable_token_file_is_a_named_error(short_tmp: Path, cell: OpsCel
 
 def test_the_guided_calibration_goes_through_the_apis_commands(short_tmp: Path, cell: OpsCell,
                                                              server: ApiServer) -> None:
-    from cell.service.guide import STEP_TEXT
+    from cell.service.guide import PAGE_STEP_TEXT, STEP_TEXT
     from cell.service.web import board_png
 
     srv = WebServer(_web_cfg(cell, short_tmp), Sources(handler=cell.handler, api=server,
@@ -233,7 +233,8 @@ def test_the_guided_calibration_goes_through_the_apis_commands(short_tmp: Path, 
         assert status == 200 and body["ok"], body
         wait_until(lambda: cell.state() == "calibrate_1", what="step 1")
         st = h.ask("GET", "/api/status")[1]
-        assert st["guide"]["text"] == STEP_TEXT["calibrate_1"] and st["guide"]["progress"].startswith("photos captured")
+        assert st["guide"]["text"] == PAGE_STEP_TEXT["calibrate_1"] and st["guide"]["progress"].startswith("photos captured")
+        assert "Press Capture photo" in st["guide"]["text"] and STEP_TEXT["calibrate_1"].count("Type c") == 1
         status, body, _ = h.ask("POST", "/api/command", {"cmd": "calibrate", "args": {"action": "touch", "n": 9}})
         assert status == 409 and not body["ok"] and "1..4" in body["error"], body  # the API's own check
         status, body, _ = h.ask("POST", "/api/command", {"cmd": "calibrate", "args": {"action": "abort"}})
