@@ -114,11 +114,14 @@ class CellMetrics:
     ``status``: the status now (``RuntimeHandler.cell_status``); ``engine_stats``: the scan
     engine's ``RollingStats`` (``runtime.engine.stats``); ``mm_per_count``: the belt
     encoder's scale (calibrated Ke, or ``1 / belt.counts_per_mm``) — without it no belt speed;
-    ``quiet``: ``runtime.engine.quiet_window``, so that a fold never runs into a scan.
+    ``quiet``: ``runtime.engine.quiet_window``, so that a fold never runs into a scan;
+    ``belt_speed_mm_s``: the belt tracker's own speed (None while it has none), used instead of
+    two scrapes' encoder samples when given.
     """
 
     def __init__(self, status: StatusFn, engine_stats: RollingStats, *, mm_per_count: float = 0.0,
-                 quiet: QuietFn | None = None, scan_buckets_s: Sequence[float] = SCAN_BUCKETS_S) -> None:
+                 quiet: QuietFn | None = None, scan_buckets_s: Sequence[float] = SCAN_BUCKETS_S,
+                 belt_speed_mm_s: Callable[[], float | None] | None = None) -> None:
         self._status = status
         self._stats = engine_stats
         self._quiet = quiet
@@ -138,6 +141,7 @@ class CellMetrics:
         self._status_errors = 0
         self._belt = _BeltSpeed(mm_per_count) if mm_per_count > 0 else None
         self._belt_lock = threading.Lock()
+        self._belt_speed = belt_speed_mm_s
         self.registry = CollectorRegistry(auto_describe=False)
         self.registry.register(self)
 
@@ -305,7 +309,12 @@ class CellMetrics:
         yield _gauge("cell_conveyor_frequency_ratio", "Belt drive output frequency, fraction of its maximum",
                      cv.freq_pct / 100.0)
         yield _gauge("cell_conveyor_fault_code", "Belt drive error code (0: none)", cv.fault_code)
-        if self._belt is not None:
+        if self._belt_speed is not None:
+            mm_s = self._belt_speed()
+            if mm_s is not None:
+                yield _gauge("cell_belt_speed_meters_per_second", "Belt speed, as the belt tracker measures it",
+                             mm_s * 1e-3)
+        elif self._belt is not None:
             with self._belt_lock:  # two scrapes at once must not interleave the reference sample
                 v = self._belt.update(d.encoder.t_ns, d.encoder.count, d.encoder.health is Health.OK)
             if v is not None:

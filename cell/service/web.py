@@ -515,8 +515,10 @@ def attach_web(ops: Any, rt: CellRuntime, cfg: Config) -> WebServer | None:
     tracking = getattr(planner, "tracking", None)
     metrics = None
     if cfg.web.metrics:
+        belt = tracking.belt if tracking is not None else None
         metrics = CellMetrics(ops.handler.cell_status, rt.engine.stats, quiet=rt.engine.quiet_window,
-                              mm_per_count=tracking.belt.ke if tracking is not None else 0.0)
+                              belt_speed_mm_s=(lambda: belt.velocity if belt.ready else None) if belt is not None
+                              else None)
         rt.sink.handlers.append(metrics.on_event)
     sources = Sources(handler=ops.handler, api=ops.server,
                       belt=lambda: belt_view(planner, time.monotonic_ns()),

@@ -418,3 +418,31 @@ def test_on_the_real_runtime(cell: Any) -> None:
     rt.sink.push((pick_done("plastic", PickResult.OK),))  # as the scan pushes them
     key = (("category", "plastic"), ("result", "ok"))
     wait_until(lambda: samples(scrape(m), "cell_picks").get(key) == 1, what="the sink to hand the event over")
+
+
+def test_the_belt_speed_is_the_trackers_when_given() -> None:
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from cell.cycle import RollingStats
+    from cell.service.metrics import CellMetrics
+
+    speed: list[float | None] = [None]
+    m = CellMetrics(_status_for_belt_test, RollingStats(100, 2_000_000), belt_speed_mm_s=lambda: speed[0])
+
+    def belt() -> list[float]:
+        fams = {f.name: f for f in text_string_to_metric_families(m.render()[0].decode())}
+        f = fams.get("cell_belt_speed_meters_per_second")
+        return [s.value for s in f.samples] if f else []
+    assert belt() == []  # the tracker has no speed yet: no series, not a made-up 0
+    speed[0] = 104.0
+    assert belt() == pytest.approx([0.104])
+
+
+def _status_for_belt_test():  # noqa: ANN202
+    from cell.core.image import InputImage
+    from cell.cycle import RollingStats
+    from cell.service.status import CellStatus, Devices
+
+    return CellStatus(state="run", fault=None, pick="idle", targets=0, picks_ok=0, picks_failed=0,
+                      last_picks=(), calibrated=True, scan=RollingStats(10, 2_000_000).snapshot(),
+                      devices=Devices.of(InputImage()))
