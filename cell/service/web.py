@@ -34,7 +34,7 @@ from aiohttp import web
 from cell.core.log import get_logger
 from cell.core.quiet import QuietWindow, wait_out_of_scan
 from cell.service.api import ApiError, ApiServer, ApiStartError, read_token, to_jsonable
-from cell.service.guide import GUIDE_KEYS, PAGE_STEP_TEXT, progress, touch_numbers, upstream_check
+from cell.service.guide import PAGE_STEP_TEXT, progress, touch_numbers, upstream_check
 
 if TYPE_CHECKING:
     from cell.config.loader import Config
@@ -595,7 +595,7 @@ def _guide(st: Mapping[str, Any]) -> dict[str, Any] | None:
     state = str(st.get("state"))
     cal = st.get("calibration") if isinstance(st.get("calibration"), Mapping) else {}
     out: dict[str, Any] = {"text": PAGE_STEP_TEXT.get(state, ""), "progress": progress(state, cal or {}),
-                           "keys": GUIDE_KEYS, "check": None, "result": None}
+                           "check": None, "result": None}
     if state == "calibrate_2" and len(touch_numbers(cal or {}, "upstream")) == 4:
         problems = upstream_check(cal or {})
         out["check"] = {"ok": not problems, "problems": problems}
