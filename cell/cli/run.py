@@ -18,10 +18,17 @@ from cell.kin.reach import require_reachable
 def cmd_check(args: argparse.Namespace) -> int:
     from cell.io.devices import driven
     from cell.io.profile import resolve_profiles
+    from cell.vision.detectors import unmapped_classes_error
 
     cfg = load_config(args.config)
     resolve_profiles(driven(cfg.devices.values()))  # a device's register profile is checked too
     require_reachable(cfg)  # home and bins within the robot's reach
+    v = cfg.vision
+    unmapped = unmapped_classes_error(v.detector, v.model, v.labels, v.classes,
+                                      tuple(lab for r in cfg.recipes for lab in r.labels))
+    if unmapped:  # a model class no recipe takes: refused at start too, said here first
+        print(f"cell check: {unmapped}", file=sys.stderr)
+        return 1
     calibration = _calibration_line(cfg)  # (and the pick window within it: before "OK" is printed)
     print(summary(cfg))
     print(calibration)

@@ -54,7 +54,10 @@ def build_vision(cfg: Config, calibration: Any, source_spec: str) -> Any:
                                                          cam.latency_ms if cam is not None else 0.0),
                         detector_factory=functools.partial(make_detector, cfg.vision.detector,
                                                            cfg.vision.model, cfg.vision.labels,
-                                                           cfg.vision.threads),
+                                                           cfg.vision.threads, classes=cfg.vision.classes,
+                                                           # a model class no recipe claims is an error
+                                                           known_labels=tuple(lab for r in cfg.recipes
+                                                                              for lab in r.labels)),
                         pixel_to_plane=plane, filter=fcfg, threads=cfg.vision.threads, nice=cfg.vision.nice,
                         # pictures for an open web page (made only while one asks for them)
                         preview_fps=cfg.web.preview_fps if cfg.web.enabled else 0.0)
