@@ -94,6 +94,7 @@ vision:
   detector: classical        # classical | onnx
   model: ""                  # ONNX file when detector is onnx
   labels: ""                 # optional labels file (else the model's metadata)
+  classes: {}                # the model's class names -> recipe labels, e.g. {bottle: plastic_bottle, can: metal_can}
   threads: 1
   min_confidence: 0.5
   on_down: pause             # vision lost: finish picks in flight, then pause | fault
