@@ -9,7 +9,10 @@ import pytest
 from cell.config.loader import ConfigError, load_config
 
 ROOT = Path(__file__).resolve().parents[2]
-TEXT = (ROOT / "cell.yaml").read_text()
+import re as _re
+
+# cell.yaml's own (empty) table out, so that each test writes the one it checks
+TEXT = _re.sub(r"  classes: \{\}[^\n]*\n", "", (ROOT / "cell.yaml").read_text(), count=1)
 ANCHOR = "  restart_backoff_ms:"
 
 
