@@ -32,7 +32,8 @@ class InlineVision:
     def __init__(self, cfg: Config, calibration: Any, detector: str, processing_ms: float):
         from cell.vision.filter import TargetFilter
 
-        self.detector = make_detector(detector, cfg.vision.model, cfg.vision.labels, cfg.vision.threads)
+        self.detector = make_detector(detector, cfg.vision.model, cfg.vision.labels, cfg.vision.threads,
+                                      classes=cfg.vision.classes, known_labels=cfg.recipe_labels)
         fcfg, plane = vision_parts(cfg, calibration)
         self.filter = TargetFilter(fcfg, plane)
         self.delay_ns = int(processing_ms * MS)

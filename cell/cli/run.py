@@ -24,8 +24,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     resolve_profiles(driven(cfg.devices.values()))  # a device's register profile is checked too
     require_reachable(cfg)  # home and bins within the robot's reach
     v = cfg.vision
-    unmapped = unmapped_classes_error(v.detector, v.model, v.labels, v.classes,
-                                      tuple(lab for r in cfg.recipes for lab in r.labels))
+    unmapped = unmapped_classes_error(v.detector, v.model, v.labels, v.classes, cfg.recipe_labels)
     if unmapped:  # a model class no recipe takes: refused at start too, said here first
         print(f"cell check: {unmapped}", file=sys.stderr)
         return 1

@@ -85,6 +85,11 @@ class Config:
                 return r
         return None
 
+    @property
+    def recipe_labels(self) -> tuple[str, ...]:
+        """Every label a recipe claims (what a detector's classes must map to)."""
+        return tuple(lab for r in self.recipes for lab in r.labels)
+
     def with_recipes(self, recipes: tuple[Recipe, ...]) -> "Config":
         return replace(self, recipes=recipes)
 

@@ -56,8 +56,7 @@ def build_vision(cfg: Config, calibration: Any, source_spec: str) -> Any:
                                                            cfg.vision.model, cfg.vision.labels,
                                                            cfg.vision.threads, classes=cfg.vision.classes,
                                                            # a model class no recipe claims is an error
-                                                           known_labels=tuple(lab for r in cfg.recipes
-                                                                              for lab in r.labels)),
+                                                           known_labels=cfg.recipe_labels),
                         pixel_to_plane=plane, filter=fcfg, threads=cfg.vision.threads, nice=cfg.vision.nice,
                         # pictures for an open web page (made only while one asks for them)
                         preview_fps=cfg.web.preview_fps if cfg.web.enabled else 0.0)
