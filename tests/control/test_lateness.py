@@ -81,6 +81,7 @@ def test_another_process_on_the_scan_threads_cpu_is_named_with_its_label() -> No
     try:
         time.sleep(0.5)
         os.sched_setaffinity(0, {0})  # the scan thread and the burner share one CPU
+        os.sched_setaffinity(p.pid, {0})  # (both pinned: on a busy host the burner would move away)
         probe = LatenessProbe(late_us=100.0, watch={"burner": p.pid})
         _run(lambda inp, now: OutputImage(), probe, cycles=400)
         rep = probe.report()
