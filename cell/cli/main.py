@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import re
 import select
 import sys
 from typing import Sequence
@@ -66,6 +67,9 @@ def _stdout_gone() -> bool:
         return False
 
 
+_RELATIVE_TIME = re.compile(r"^-\d+(?:\.\d+)?\s*[smhdw]$")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         try:
@@ -82,7 +86,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_READER_GONE
 
 
+def join_relative_times(argv: Sequence[str]) -> list[str]:
+    """``--since -1h`` as ``--since=-1h``: argparse takes a value that starts with ``-`` for an
+    option (only negative numbers pass), so the form the help shows would be refused."""
+    out: list[str] = []
+    it = iter(argv)
+    for a in it:
+        if a in ("--since", "--until"):
+            nxt = next(it, None)
+            if nxt is not None and _RELATIVE_TIME.match(nxt):
+                out.append(f"{a}={nxt}")
+                continue
+            out.append(a)
+            if nxt is not None:
+                out.append(nxt)
+            continue
+        out.append(a)
+    return out
+
+
 def _run(argv: Sequence[str] | None) -> int:
+    argv = join_relative_times(sys.argv[1:] if argv is None else list(argv))
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

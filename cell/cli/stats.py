@@ -236,8 +236,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def _period(p: argparse.ArgumentParser) -> None:
     p.add_argument("--db", help="statistics database (default: paths.stats_db of cell.yaml)")
-    p.add_argument("--since", type=parse_when, help="ISO date/time, or relative as --since=-1h (-30m, -2d; with the = sign)")
-    p.add_argument("--until", type=parse_when, help="ISO date/time, or relative as --until=-1h (default: now)")
+    p.add_argument("--since", type=parse_when, help="ISO date/time, or relative: -1h, -30m, -2d")
+    p.add_argument("--until", type=parse_when, help="ISO date/time, or relative: -1h (default: now)")
 
 
 def register(sub: Any) -> None:
