@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from cell.config.dsl import Section
 
@@ -60,30 +61,29 @@ def load(top: Section) -> Timing:
     return t
 
 
-def rt_priority_arg(text: str) -> int:
-    """``--rt`` on a command line: a SCHED_FIFO priority (argparse names the option on error)."""
+def _bounded_arg(text: str, convert: type, lo: float, hi: float, what: str, kind: str, shown: str) -> Any:
+    """A command-line value in [lo, hi] (argparse names the option on error)."""
     import argparse
 
     try:
-        v = int(text)
+        v = convert(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number 0..99 (a SCHED_FIFO priority), got {text!r}")
-    if not 0 <= v <= 99:
-        raise argparse.ArgumentTypeError(f"must be 0..99 (a SCHED_FIFO priority), got {v}")
+        raise argparse.ArgumentTypeError(f"must be {kind}, got {text!r}") from None
+    if not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(f"must be {what}, got {v:{shown}}")
     return v
+
+
+def rt_priority_arg(text: str) -> int:
+    """``--rt`` on a command line: a SCHED_FIFO priority."""
+    return _bounded_arg(text, int, 0, 99, "0..99 (a SCHED_FIFO priority)",
+                        "a whole number 0..99 (a SCHED_FIFO priority)", "d")
 
 
 def period_ms_arg(text: str) -> float:
     """``--period-ms`` on a command line: the scan period, within ``timing.scan_period_ms``'s bounds."""
-    import argparse
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number of milliseconds, got {text!r}")
-    if not 0.5 <= v <= 100.0:
-        raise argparse.ArgumentTypeError(f"must be 0.5..100 ms (as timing.scan_period_ms), got {v:g}")
-    return v
+    return _bounded_arg(text, float, 0.5, 100.0, "0.5..100 ms (as timing.scan_period_ms)",
+                        "a number of milliseconds", "g")
 
 
 def with_overrides(t: Timing, *, rt_priority: int | None = None, scan_period_ms: float | None = None) -> Timing:
