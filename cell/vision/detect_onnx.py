@@ -296,7 +296,11 @@ class OnnxDetector:
                                                   str(model_path))
         self.task = str(meta.get("task", ""))
         out_shapes = [tuple(o.shape) for o in self.session.get_outputs()]
-        self.layout: str | None = choose_layout(self.task, out_shapes, len(self.names) or None)
+        try:
+            self.layout: str | None = choose_layout(self.task, out_shapes, len(self.names) or None)
+        except ValueError as e:  # the file is named, and what the cell does take
+            raise ValueError(f"{Path(model_path).name}: {e}; export a detect, obb or segment model for "
+                             "vision.model") from None
         # ``export(nms=False)`` of an NMS-free head (YOLO26): rows ``x1 y1 x2 y2 score class extra…``
         # (OBB: ``cx cy w h score class angle``), already the final detections.
         self.end2end = meta.get("end2end", "False") == "True"
