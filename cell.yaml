@@ -11,9 +11,11 @@ timing:
   scan_nice: -10             # without rt_priority: the scan thread's nice (needs CAP_SYS_NICE)
   io_nice: -5                # ... and the bus loops' (the log line scan.priorities says what each got)
   gil_switch_us: 25          # a thread holding the interpreter lock gives it up this soon
+  scan_holds_lock: true      # ... but not the scan: from its wake-up to its write it keeps it
   spin_us: 120               # the scan spins (does not sleep) at least this long before a deadline,
   spin_max_us: 1200          # and, with rt_priority, up to this long while the host wakes it late (0: fixed)
-  cpu_affinity: []           # e.g. [1] to pin the scan to core 1
+  cpu_affinity: auto         # the scan alone on the last CPU (auto, on 2+ CPUs), or e.g. [1]; [] leaves it to the kernel
+  other_cpus: auto           # every other thread, the vision worker: the other CPUs (auto), or e.g. [0]
   gc_slack_ms: 1.0           # run the garbage collector only with this much slack left
   shutdown_ms: 2000          # SIGTERM → safe outputs → exit within this
   pick_timeout_ms: 4000      # deadline of any single pick state

@@ -14,6 +14,7 @@ start-up and generation 0 is collected only when a scan leaves enough slack.
 from __future__ import annotations
 
 import ctypes
+import sys
 import gc
 import os
 import threading
@@ -150,6 +151,9 @@ class Watchdog:
         self._scan_no = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="scan-watchdog", daemon=True)
+        # started by the scan thread, it would inherit the scan's CPU: a SCHED_FIFO scan stuck
+        # in a loop there would starve the one thread that is to notice (cell.engine.cpus)
+        self.cpus: tuple[int, ...] = ()
 
     def start(self) -> None:
         self._thread.start()
@@ -167,6 +171,11 @@ class Watchdog:
         self.scan_started = 0
 
     def _loop(self) -> None:
+        if self.cpus:
+            try:
+                os.sched_setaffinity(0, set(self.cpus))
+            except (OSError, ValueError):
+                pass
         interval = max(self.limit_ns / 4e9, 0.001)
         while not self._stop.wait(interval):
             started = self.scan_started
@@ -244,7 +253,7 @@ class ScanEngine:
                  on_stall: Callable[[], None] | None = None,
                  slack: Callable[[int], None] | None = None, gc_slack_ns: int = 1_000_000,
                  clock: Callable[[], int] = time.monotonic_ns, probe: Probe | None = None,
-                 spin_ns: int = _SPIN_NS, spin_max_ns: int = 0):
+                 spin_ns: int = _SPIN_NS, spin_max_ns: int = 0, hold_lock: bool = False):
         self.period_ns = period_ns
         self.read = read
         self.step = step
@@ -256,6 +265,11 @@ class ScanEngine:
         self.gc_slack_ns = gc_slack_ns
         self.probe = probe
         self.spin_ns = spin_ns
+        # hold_lock: from its wake-up to its write the scan keeps the interpreter lock (the
+        # switch interval is a whole period then, so a thread waiting for the lock does not
+        # force a hand-over in the spin or the step); the interval set before ``run`` is
+        # what the others get in the scan's slack
+        self.hold_lock = hold_lock
         # spin_max_ns > 0: the spin adapts to this host, as long as its sleeps overshoot (p99
         # of the last 512, plus a quarter), between spin_ns and spin_max_ns.  A virtual CPU left
         # idle may wake a millisecond late; one that spins is already running at the deadline.
@@ -299,6 +313,8 @@ class ScanEngine:
             except OSError:
                 pass
         self.running = True
+        hold_s = period / 1e9 if self.hold_lock else 0.0
+        yield_s = sys.getswitchinterval()
         busy_until = 0  # when the scan thread's own work (scan, collection, slack hooks) ended
         start = clock()
         deadline = start + period
@@ -306,7 +322,7 @@ class ScanEngine:
         end = start + duration_ns if duration_ns else None
         try:
             while not self._stop.is_set():
-                woke = self._wait_until(deadline)
+                woke = self._wait_until(deadline, hold_s)
                 t0 = clock()
                 lateness = t0 - deadline
                 if probe is not None:
@@ -321,6 +337,8 @@ class ScanEngine:
                 self.watchdog.begin(t0)
                 out = self.step(self.read(), t0)
                 self.write(out)
+                if hold_s:
+                    sys.setswitchinterval(yield_s)
                 t1 = clock()
                 self.watchdog.end()
                 stats.watchdog_trips = self.watchdog.trips
@@ -340,6 +358,7 @@ class ScanEngine:
                     break
         finally:
             self.running = False
+            sys.setswitchinterval(yield_s)
             self.watchdog.stop()
             if self._schedstat_fd >= 0:
                 os.close(self._schedstat_fd)
@@ -352,19 +371,24 @@ class ScanEngine:
         """The statistics so far (any thread) with the spin in use."""
         return replace(self.stats.snapshot(), spin_us=self.spin_ns / 1e3)
 
-    def _wait_until(self, deadline: int) -> int:
-        """Sleep until shortly before ``deadline``, then spin; returns when the sleep ended."""
+    def _wait_until(self, deadline: int, hold_s: float = 0.0) -> int:
+        """Sleep until shortly before ``deadline``, then spin (keeping the interpreter lock
+        with ``hold_s``); returns when the sleep ended."""
         clock, spin = self.clock, self.spin_ns
         left = deadline - clock()
         if left > spin:
             queued = self._queued_ns()
             time.sleep((left - spin) / 1e9)
+            if hold_s:
+                sys.setswitchinterval(hold_s)
             woke = clock()
             if self.spin_max_ns:
                 # the time spent runnable behind other tasks is not a late wake-up: spinning
                 # would not help against it (under CFS it would only use up the scan's share)
                 self._note_overshoot(woke - (deadline - spin) - (self._queued_ns() - queued))
         else:
+            if hold_s:
+                sys.setswitchinterval(hold_s)
             woke = clock()
         while clock() < deadline:
             pass

@@ -21,7 +21,7 @@ from cell.control.controller import Controller, Planner
 from cell.cycle import ScanEngine
 from cell.core.image import Command, CommandKind, InputImage, OutputImage
 from cell.engine.lateness import LatenessProbe, why_lines
-from cell.engine.priorities import apply_priorities, spin_limit_ns
+from cell.engine.priorities import apply_priorities, saved_priorities, spin_limit_ns
 from cell.engine.slackplan import SlackPlanner
 from cell.sim.plant_io import RealTimePlant
 
@@ -40,6 +40,32 @@ def _burn(stop: "mp.synchronize.Event", nice: int = 0) -> None:  # type: ignore[
         _ = (g > g.mean()).sum()
 
 
+# the floor's step: pure-Python work of about the cell's own scan median on the 2-core host it
+# was built on, so that the floor's scan time is what the host makes of such a step (a fixed
+# 40 µs loop there had a p99 of ~130 µs on a CPU of its own)
+FLOOR_WORK_US = 40.0
+
+
+def fixed_work(us: float) -> Callable[[], int]:
+    """A call that does ``us`` of pure-Python work on this host undisturbed (the best of
+    several timings of the same loop)."""
+    def loop(n: int) -> int:
+        s = 0
+        for i in range(n):
+            s += i * i
+        return s
+
+    best = min(_timed(loop, 2000) for _ in range(20)) / 2000  # ns per iteration
+    n = max(1, int(us * 1e3 / max(best, 1.0)))
+    return lambda: loop(n)
+
+
+def _timed(fn: Callable[[int], int], n: int) -> int:
+    t0 = time.perf_counter_ns()
+    fn(n)
+    return time.perf_counter_ns() - t0
+
+
 def make_planner(cfg: Config, n_targets: int) -> Planner:
     """The real belt tracker and scheduler, kept at about ``n_targets`` through ``feed(now)``."""
     from cell.bench.track import FeedPlanner
@@ -48,10 +74,12 @@ def make_planner(cfg: Config, n_targets: int) -> Planner:
 
 
 def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt: int = 0,
-                   cpus: tuple[int, ...] = (), targets: int = 50, empty: bool = False,
-                   why: bool = False, page: bool = False) -> dict[str, object]:
-    """``empty``: the engine with a step that does nothing — the host's own floor (what its
-    scheduler and hypervisor alone cost in lateness and overruns)."""
+                   cpus: tuple[int, ...] | None = None, targets: int = 50, empty: bool = False,
+                   why: bool = False, page: bool = False, neighbours: tuple[int, ...] = ()) -> dict[str, object]:
+    """``empty``: the engine with a step of fixed work (``FLOOR_WORK_US`` of Python, no I/O) — the
+    host's own floor (what its scheduler and hypervisor alone cost in lateness, scan time and
+    overruns).  ``cpus``: the scan's CPUs in
+    place of ``timing.cpu_affinity``; ``neighbours``: processes placed with the load (``timing.other_cpus``)."""
     planner = make_planner(cfg, targets)
     ctl = Controller(cfg, planner, calibrated=True)
     plant = RealTimePlant(cfg)
@@ -75,7 +103,12 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
         if not empty:
             plant.write(out)
 
-    step = (lambda inp, now: idle_out) if empty else ctl.step
+    work = fixed_work(FLOOR_WORK_US) if empty else (lambda: 0)
+
+    def fixed_step(inp: InputImage, now: int) -> OutputImage:
+        work()
+        return idle_out
+
     last_in = [InputImage()]
 
     def stepped(inp: InputImage, now: int) -> OutputImage:
@@ -99,31 +132,38 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
             planning.hook(left)
         plant.service()
 
-    # the cell's own priorities (timing:), with --rt and --cpu in place of rt_priority and
-    # cpu_affinity; no bus loops here (the plant is in process)
+    # the cell's own priorities and CPUs (timing:), with --rt and --cpu in place of rt_priority
+    # and cpu_affinity; no bus loops here (the plant is in process)
     timing = replace(with_overrides(cfg.timing, rt_priority=rt, scan_period_ms=period_ms), io_rt_priority=0,
-                     cpu_affinity=cpus)
-    got = apply_priorities(timing, ())
-    notes = got["refused"]
-    probe = LatenessProbe(watch={"vision stand-in": worker.pid} if worker is not None and worker.pid else {}) \
-        if why else None
-    engine = ScanEngine(int(period_ms * 1e6), read, step if empty else stepped, write,
+                     cpu_affinity=cpus if cpus is not None else cfg.timing.cpu_affinity)
+    engine = ScanEngine(int(period_ms * 1e6), read, fixed_step if empty else stepped, write,
                         window=max(1000, int(seconds * 1000 / period_ms)),
                         watchdog_ns=cfg.timing.watchdog_ms * 1_000_000, gc_slack_ns=int(cfg.timing.gc_slack_ms * 1e6),
-                        slack=None if empty else slack, probe=probe, spin_ns=int(timing.spin_us * 1e3),
-                        spin_max_ns=spin_limit_ns(timing, got))
-    why = None
+                        slack=None if empty else slack, spin_ns=int(timing.spin_us * 1e3),
+                        hold_lock=timing.scan_holds_lock)
     watcher = None
     if page and not empty:
         from cell.bench.scan_page import PageWatcher
 
         watcher = PageWatcher(cfg, ctl, engine, lambda: last_in[0])
+    placed = [*neighbours, *([worker.pid] if worker is not None and worker.pid else []),
+              *([watcher.browser.pid] if watcher is not None and watcher.browser is not None else [])]
+    restore = saved_priorities()
+    got = apply_priorities(timing, (), neighbours=placed)
+    engine.spin_max_ns = spin_limit_ns(timing, got)
+    engine.watchdog.cpus = got["placement"].others
+    notes = got["refused"]
+    probe = LatenessProbe(watch={"vision stand-in": worker.pid} if worker is not None and worker.pid else {}) \
+        if why else None
+    engine.probe = probe
+    why = None
     try:
         stats = engine.run(duration_ns=int(seconds * 1e9))
         if probe is not None:  # before the stand-in stops: its CPU time is read from its tasks
             why = probe.report().as_dict()
             probe.close()
     finally:
+        restore()
         if watcher is not None:
             watcher.close()
         stop.set()
@@ -134,9 +174,9 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
     d = stats.as_dict()
     d.update({"load": load, "targets": planner.target_count(), "state": ctl.cell.state,
               "picks": ctl.picks_ok + ctl.picks_failed, "rt_priority": rt if not notes else 0,
-              "priority": got["scan"], "gil_switch_us": cfg.timing.gil_switch_us,
+              "priority": got["scan"], "cpus": got["cpus"], "gil_switch_us": cfg.timing.gil_switch_us,
               "notes": notes, "host": f"{platform.node()} {os.cpu_count()} cores {platform.machine()}",
-              "planner": "none (empty step)" if empty else type(planner).__name__,
+              "planner": f"none (a fixed {FLOOR_WORK_US:g} µs step)" if empty else type(planner).__name__,
               "planning": planning.summary() if planning is not None else None})
     if why is not None:
         d["why"] = why
@@ -146,7 +186,7 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
 
 
 def run_with_page(cfg: Config, period_ms: float, seconds: float, load: bool, rt: int = 0,
-                  cpus: tuple[int, ...] = (), targets: int = 50, why: bool = False) -> dict[str, object]:
+                  cpus: tuple[int, ...] | None = None, targets: int = 50, why: bool = False) -> dict[str, object]:
     """The cell's step without and with the operator's page open in a browser, alternated in
     four quarters (without, with, without, with) so a drift of the host falls on both; the two
     runs of each kind show the noise a difference is read against."""
@@ -162,8 +202,8 @@ def run_with_page(cfg: Config, period_ms: float, seconds: float, load: bool, rt:
 
 
 def run_with_floor(cfg: Config, period_ms: float, seconds: float, load: bool, rt: int = 0,
-                   cpus: tuple[int, ...] = (), targets: int = 50, why: bool = False) -> dict[str, object]:
-    """The host's floor (the empty step) and the cell's step, back to back under the same load,
+                   cpus: tuple[int, ...] | None = None, targets: int = 50, why: bool = False) -> dict[str, object]:
+    """The host's floor (a fixed step) and the cell's step, back to back under the same load,
     so a figure is always read against what the host alone did in the same minute: half the
     time each, the floor first."""
     floor = run_scan_bench(cfg, period_ms, seconds / 2.0, load, rt, cpus, targets, empty=True, why=why)
@@ -172,15 +212,22 @@ def run_with_floor(cfg: Config, period_ms: float, seconds: float, load: bool, rt
     return {"cell": cell, "floor": floor,
             # the cell's overrun rate against the host's own (inf: the floor had none, the cell some)
             "overrun_ratio": (c_rate / f_rate) if f_rate > 0 else (0.0 if c_rate == 0 else float("inf")),
-            "lateness_p99_over_floor_us": cell["lateness_us"]["p99"] - floor["lateness_us"]["p99"]}  # type: ignore[index]
+            "lateness_p99_over_floor_us": cell["lateness_us"]["p99"] - floor["lateness_us"]["p99"],  # type: ignore[index]
+            "scan_p99_over_floor_us": cell["scan_us"]["p99"] - floor["scan_us"]["p99"]}  # type: ignore[index]
+
+
+def _cpu_text(cpus: object) -> str:
+    return ",".join(map(str, cpus)) if isinstance(cpus, list) else "any"
 
 
 def _print(d: dict[str, object], title: str) -> None:
     la, sc = d["lateness_us"], d["scan_us"]  # type: ignore[index]
     print(f"{title} on {d['host']} ({'with' if d['load'] else 'without'} load, {d['targets']} targets, "
           f"{d['planner']}, state {d['state']})")
+    cpus = d.get("cpus") or {}
     print(f"  period        {d['period_ms']:.3f} ms   cycles {d['cycles']}   scan thread {d['priority']}, "
-          f"spin {d['spin_us']:.0f} µs, lock switch {d['gil_switch_us']:g} µs")
+          f"spin {d['spin_us']:.0f} µs, lock switch {d['gil_switch_us']:g} µs, "
+          f"CPUs: scan {_cpu_text(cpus.get('scan'))}, load {_cpu_text(cpus.get('others'))}")
     print(f"  lateness  µs  p50 {la['p50']:8.1f}  p99 {la['p99']:8.1f}  p99.9 {la['p999']:8.1f}  max {la['max']:8.1f}")
     print(f"  scan      µs  p50 {sc['p50']:8.1f}  p99 {sc['p99']:8.1f}  max {sc['max']:8.1f}")
     print(f"  overruns      {d['overruns']}  (rate {d['overrun_rate']:.2e}; in {d['overrun_events']} stalls, "
@@ -198,7 +245,7 @@ def _print(d: dict[str, object], title: str) -> None:
 
 def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
-    cpus = tuple(args.cpu or ())
+    cpus = tuple(args.cpu) if args.cpu else None
     if args.page:
         got = run_with_page(cfg, args.period_ms, args.seconds, args.load, args.rt, cpus, args.targets, args.why)
         if args.json:
@@ -220,16 +267,16 @@ def main(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(d))
         else:
-            _print(d, "host floor (empty step)" if args.empty else "scan benchmark")
+            _print(d, "host floor (fixed step)" if args.empty else "scan benchmark")
         return 0
     both = run_with_floor(cfg, args.period_ms, args.seconds, args.load, args.rt, cpus, args.targets, args.why)
     if args.json:
         print(json.dumps(both))
         return 0
-    _print(both["floor"], "host floor (empty step, first half)")  # type: ignore[arg-type]
+    _print(both["floor"], "host floor (fixed step, first half)")  # type: ignore[arg-type]
     _print(both["cell"], "the cell's step (second half)")  # type: ignore[arg-type]
     print(f"  against the floor: overrun rate x{both['overrun_ratio']:.2f}, "
-          f"lateness p99 {both['lateness_p99_over_floor_us']:+.1f} µs")
+          f"lateness p99 {both['lateness_p99_over_floor_us']:+.1f} µs, scan p99 {both['scan_p99_over_floor_us']:+.1f} µs")
     return 0
 
 
@@ -243,7 +290,7 @@ def register_bench(bench: argparse._SubParsersAction) -> None:
     p.add_argument("--cpu", type=int, action="append", help="pin the scan to this CPU (repeatable)")
     p.add_argument("--targets", type=int, default=50)
     p.add_argument("--empty", action="store_true",
-                   help="only a step that does nothing: the host's own lateness and overruns")
+                   help="only a step of fixed work (40 µs of Python): the host's own lateness, scan time and overruns")
     p.add_argument("--no-floor", action="store_true",
                    help="only the cell's step (by default the host's floor runs first, half the time each)")
     p.add_argument("--why", action="store_true",

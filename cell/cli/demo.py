@@ -88,10 +88,11 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
         _, fport = addr["frames"]
         cfg = replace(cfg, sim=replace(cfg.sim, host=host, robot_port=rport, modbus_port=mport, frame_port=fport))
         rt = build_live(cfg, argparse.Namespace(), None)
+        rt.neighbours.append(proc.pid)  # the plant's stand-in shares the vision worker's CPUs
         writer = _stats_writer(cfg, rt)
         # wait for the devices and the vision worker before starting (READY, as the service does)
         rt.io.wait_ready(30.0)
-        floor = _host_floor(cfg)
+        floor = _host_floor(cfg, neighbours=(*rt.io.worker_pids(), proc.pid))
         probe = None
         if why:
             from cell.engine.lateness import LatenessProbe
@@ -147,13 +148,14 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
             "host_floor": floor, "truth_log": str(truth_path), "why": why_report}
 
 
-def _host_floor(cfg: Config, seconds: float = 5.0) -> dict[str, Any]:
+def _host_floor(cfg: Config, seconds: float = 5.0, neighbours: tuple[int, ...] = ()) -> dict[str, Any]:
     """The host's own lateness and overruns just before the run, with the simulator, the vision
-    worker and the drivers already going: the same engine with a step that does nothing."""
+    worker and the drivers already going (on the CPUs the run gives them): the same engine with a
+    step of fixed work (``cell.bench.scan.FLOOR_WORK_US``)."""
     from cell.bench.scan import run_scan_bench
 
     d = run_scan_bench(cfg, cfg.timing.scan_period_ms, seconds, load=False, rt=cfg.timing.rt_priority,
-                       cpus=cfg.timing.cpu_affinity, empty=True)
+                       empty=True, neighbours=neighbours)
     return {"seconds": seconds, "lateness_us": d["lateness_us"], "overrun_rate": d["overrun_rate"],
             "overruns": d["overruns"], "overrun_events": d["overrun_events"], "longest_stall_ms": d["longest_stall_ms"]}
 
@@ -181,7 +183,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"  scan lateness p50 {la['p50']:.0f} µs, p99 {la['p99']:.0f} µs; overruns {sc['overruns']} "
           f"(rate {sc['overrun_rate']:.1e}) in {sc['overrun_events']} stalls, the longest {sc['longest_stall_ms']:.1f} ms")
     host = fl["overrun_rate"] * sc["cycles"]
-    print(f"  host floor ({fl['seconds']:g} s, empty step, just before): lateness p99 {fla['p99']:.0f} µs, overrun rate "
+    print(f"  host floor ({fl['seconds']:g} s, a fixed step, just before): lateness p99 {fla['p99']:.0f} µs, overrun rate "
           f"{fl['overrun_rate']:.1e}: about {host:.0f} of the {sc['overruns']} overruns are the host's own")
     if d["why"] is not None:
         from cell.engine.lateness import why_lines

@@ -4,6 +4,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import yaml
+
 from cell.config.dsl import Section
 
 
@@ -18,9 +20,13 @@ class Timing:
     io_nice: int = -5  # likewise for the bus loops and the robot driver
     gil_switch_us: float = 25.0  # a thread holding the interpreter lock yields it this soon
     bus_quiet: bool = True  # bus loops start no transaction in the scan's window
+    scan_holds_lock: bool = True  # the scan keeps the interpreter lock from its wake-up to its write
     spin_us: float = 120.0  # the scan thread spins (does not sleep) at least this long before a deadline
     spin_max_us: float = 1200.0  # ... and, at rt_priority, up to this long while its sleeps overshoot (0: fixed)
-    cpu_affinity: tuple[int, ...] = ()
+    # None: auto (cell.engine.cpus: the scan alone on the last CPU, the rest on the others);
+    # (): where the kernel puts it
+    cpu_affinity: tuple[int, ...] | None = None
+    other_cpus: tuple[int, ...] | None = None  # every other thread, the vision worker (None: auto)
     gc_slack_ms: float = 1.0  # collect generation 0 only when this much slack is left
     shutdown_ms: float = 2000.0  # SIGTERM → safe outputs → exit within this
     pick_timeout_ms: float = 4000.0  # any single pick state longer than this fails the pick
@@ -39,11 +45,13 @@ def load(top: Section) -> Timing:
         scan_nice=s.getint("scan_nice", -10, minval=-20, maxval=19),
         io_nice=s.getint("io_nice", -5, minval=-20, maxval=19),
         bus_quiet=s.getbool("bus_quiet", True),
+        scan_holds_lock=s.getbool("scan_holds_lock", True),
         gil_switch_us=s.getfloat("gil_switch_us", 25.0, minval=20.0, maxval=5000.0, unit="µs"),
         spin_us=s.getfloat("spin_us", 120.0, minval=0.0, maxval=100000.0, unit="µs"),
         spin_max_us=s.getfloat("spin_max_us", min(1200.0, 0.6 * period * 1e3), minval=0.0, maxval=100000.0,
                                unit="µs"),
-        cpu_affinity=s.getlist("cpu_affinity", (), of=int),
+        cpu_affinity=_cpus(s, "cpu_affinity"),
+        other_cpus=_cpus(s, "other_cpus"),
         gc_slack_ms=s.getfloat("gc_slack_ms", 1.0, minval=0.0, maxval=100.0, unit="ms"),
         shutdown_ms=s.getfloat("shutdown_ms", 2000.0, minval=100.0, maxval=60000.0, unit="ms"),
         pick_timeout_ms=s.getfloat("pick_timeout_ms", 4000.0, minval=100.0, maxval=60000.0, unit="ms"),
@@ -57,8 +65,23 @@ def load(top: Section) -> Timing:
     if t.spin_max_us and not t.spin_us <= t.spin_max_us <= 0.8 * t.scan_period_ms * 1e3:
         s.error("spin_max_us", f"must be between spin_us ({t.spin_us:g}) and 80 % of the scan period "
                                f"({0.8 * t.scan_period_ms * 1e3:g} µs), or 0 for a fixed spin")
+    if t.cpu_affinity and t.other_cpus and set(t.cpu_affinity) & set(t.other_cpus):
+        s.error("other_cpus", f"must not share a CPU with cpu_affinity {list(t.cpu_affinity)}: the scan's CPU is its own")
     s.finish()
     return t
+
+
+def _cpus(s: Section, key: str) -> tuple[int, ...] | None:
+    """``auto`` (None), or a list of CPU numbers (``[]``: leave it to the kernel)."""
+    node = s.node_of(key)
+    if node is None or (isinstance(node, yaml.ScalarNode) and node.value == "auto"):
+        s.getstr(key, "auto")
+        return None
+    cpus = s.getlist(key, (), of=int)  # anything else: a list, or the error says so
+    for c in cpus:
+        if not 0 <= c < 1024:
+            s.error(key, f"must list CPU numbers 0..1023, got {c}")
+    return cpus
 
 
 def _bounded_arg(text: str, convert: type, lo: float, hi: float, what: str, kind: str, shown: str) -> Any:

@@ -165,6 +165,11 @@ class DriverPlant:
         """The bus loops and the robot driver's thread (for their priorities)."""
         return tuple(th for th in (*self.modbus.threads(), self.robot.thread) if th is not None)
 
+    def worker_pids(self) -> tuple[int, ...]:
+        """The vision worker's process (placed with the cell's other work, ``timing.other_cpus``)."""
+        pid = self.vision.pid if self.vision is not None else None
+        return (pid,) if pid else ()
+
     def connected(self) -> bool:
         inp = self.read()
         return all(getattr(inp, n).health is Health.OK for n in ("encoder", "conveyor", "gripper", "vacuum", "robot"))

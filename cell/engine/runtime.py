@@ -95,7 +95,8 @@ class CellRuntime:
         self.engine = ScanEngine(cfg.period_ns, self._read, self._step, self._write,
                                  window=cfg.timing.stats_window, watchdog_ns=int(cfg.timing.watchdog_ms * 1e6),
                                  on_stall=self._on_stall, gc_slack_ns=int(cfg.timing.gc_slack_ms * 1e6),
-                                 slack=self._slack, spin_ns=int(cfg.timing.spin_us * 1e3))
+                                 slack=self._slack, spin_ns=int(cfg.timing.spin_us * 1e3),
+                                 hold_lock=cfg.timing.scan_holds_lock)
         self._inp: InputImage | None = None
         self._slack_hooks: list[Callable[[int], None]] = []
         # the planner's search in the slack after each scan, when the planner plans that way
@@ -105,6 +106,9 @@ class CellRuntime:
                                          lambda: self.engine.next_deadline_ns)
             self._slack_hooks.append(self.planning.hook)
         self._deadline: threading.Timer | None = None  # armed by a stop signal (timing.shutdown_ms)
+        # other processes placed on the CPUs of the cell's other work (timing.other_cpus): a
+        # co-located simulator; the vision worker is the drivers' own (``worker_pids``)
+        self.neighbours: list[int] = []
 
     # -- command inbox (any thread) ------------------------------------------------------------
     def submit(self, kind: CommandKind, arg: str = "", *, jog: JogRequest | None = None,
@@ -166,8 +170,10 @@ class CellRuntime:
     # -- life cycle ------------------------------------------------------------------------------
     def _priorities(self) -> None:
         io_threads = getattr(self.io, "io_threads", lambda: ())()
-        got = apply_priorities(self.cfg.timing, io_threads, self.log)
+        workers = getattr(self.io, "worker_pids", lambda: ())()
+        got = apply_priorities(self.cfg.timing, io_threads, self.log, neighbours=(*workers, *self.neighbours))
         self.engine.spin_max_ns = spin_limit_ns(self.cfg.timing, got)
+        self.engine.watchdog.cpus = got["placement"].others
         set_quiet = getattr(self.io, "set_quiet", None)
         if set_quiet is not None and self.cfg.timing.bus_quiet:  # bus loops keep their lock-holding work out of the scan
             set_quiet(self.engine.quiet_window)

@@ -1,4 +1,4 @@
-"""``cell bench scan`` runs the real step with the real tracker, or an empty step for the host's floor.
+"""``cell bench scan`` runs the real step with the real tracker, or a fixed step for the host's floor.
 
 Timing figures are not asserted (benchmarks are not tests); what is asserted is what ran."""
 from __future__ import annotations
@@ -17,7 +17,7 @@ def test_scan_bench_runs_the_real_step_with_tracked_targets():
 
 def test_scan_bench_empty_step_is_the_hosts_floor():
     d = run_scan_bench(load_config(), period_ms=2.0, seconds=0.5, load=False, empty=True)
-    assert d["planner"] == "none (empty step)" and d["state"] == "idle" and d["picks"] == 0
+    assert d["planner"] == "none (a fixed 40 µs step)" and d["state"] == "idle" and d["picks"] == 0
     assert d["cycles"] > 50
 
 
@@ -27,7 +27,7 @@ def test_one_invocation_reports_the_cell_beside_the_hosts_floor(capsys):
     assert main(["bench", "scan", "--seconds", "1", "--targets", "10", "--json"]) == 0
     import json
     d = json.loads(capsys.readouterr().out)
-    assert d["floor"]["planner"] == "none (empty step)" and d["cell"]["planner"] == "FeedPlanner"
+    assert d["floor"]["planner"] == "none (a fixed 40 µs step)" and d["cell"]["planner"] == "FeedPlanner"
     assert d["floor"]["cycles"] > 50 and d["cell"]["cycles"] > 50
     assert "overrun_ratio" in d and "lateness_p99_over_floor_us" in d
     assert main(["bench", "scan", "--seconds", "1", "--targets", "10"]) == 0

@@ -47,6 +47,10 @@ BROKEN = [
      "must be below rt_priority (50)", "io_rt_priority"),
     ("cell.yaml", "spin_max_us: 1200", "spin_max_us: 1900", "timing.spin_max_us", "must be between spin_us",
      "spin_max_us"),
+    ("cell.yaml", "  cpu_affinity: auto ", "  cpu_affinity: 1 ", "timing.cpu_affinity", "must be a list, got 1",
+     "cpu_affinity"),
+    ("cell.yaml", "  cpu_affinity: auto ", "  cpu_affinity: [1, 2000] ", "timing.cpu_affinity",
+     "must list CPU numbers 0..1023, got 2000", "cpu_affinity"),
     ("cell.yaml", "bus: rs485,   unit: 6", "bus: rs458,   unit: 6", "devices.conveyor.bus", "not defined under buses",
      "conveyor:"),
     ("cell.yaml", "unit: 10, profile", "unit: 300, profile", "devices.encoder.unit", "must be <= 247", "encoder:"),
@@ -102,6 +106,17 @@ def test_broken_file_names_file_line_option_rule(cellcopy: Path, rel: str, old: 
     if needle is not None:
         assert p.line == _line_of(target, needle.split()[0] if needle != "labels:" else needle), str(p)
     assert str(p).startswith(f"{p.file}:{p.line}:{p.column}: {option}: ")
+
+
+def test_the_scans_cpu_is_not_shared_with_the_others(cellcopy: Path) -> None:
+    cfg = cellcopy / "cell.yaml"
+    _edit(cfg, "  cpu_affinity: auto ", "  cpu_affinity: [1] ")
+    _edit(cfg, "  other_cpus: auto ", "  other_cpus: [0, 1] ")
+    with pytest.raises(ConfigError) as err:
+        load_config(cfg)
+    (p,) = err.value.problems
+    assert (p.option, p.line) == ("timing.other_cpus", _line_of(cfg, "other_cpus"))
+    assert "must not share a CPU with cpu_affinity [1]" in p.rule
 
 
 def test_all_errors_of_a_file_are_reported_at_once(cellcopy: Path) -> None:
