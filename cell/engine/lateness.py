@@ -44,6 +44,17 @@ class _Task:
     run: int = 0
     wait: int = 0
     run0: int = 0  # when first seen
+    # may run on the scan's CPU (its affinity meets the scan's): only such a task can have
+    # queued the scan; one placed elsewhere (cell.engine.cpus) is never named for "cpu"
+    shares_cpu: bool = True
+
+
+def _affinity(tid: int) -> set[int]:
+    """A task's CPUs (empty where unknown: it then counts as sharing the scan's)."""
+    try:
+        return os.sched_getaffinity(tid)
+    except OSError:
+        return set()
 
 
 @dataclass
@@ -70,6 +81,9 @@ class LatenessReport:
             n = self.by_cause.get(c, 0)
             if n:
                 who = ", ".join(f"{t} {k}" for cc, t, k in self.culprits if cc == c)
+                named = sum(k for cc, _, k in self.culprits if cc == c)
+                if c == "cpu" and named < n:  # queued behind a task not of the cell (kernel, other programs)
+                    who = ", ".join(x for x in (who, f"not the cell's {n - named}") if x)
                 st = self.stalls_by_cause.get(c, 0)
                 out.append(f"  {c:5s} {n:6d} scans ({st} a period or more), {self.lateness_ms_by_cause[c]:9.1f} ms "
                            f"late in all" + (f"  ({who})" if who and c in ("cpu", "gil") else ""))
@@ -132,7 +146,7 @@ class LatenessProbe:
         ours_busiest, ours_most = "", 0
         for t in self._tasks.values():
             r = _read(t.fd)[0] - t.run
-            if r > most:
+            if r > most and t.shares_cpu:
                 busiest, most = t.name, r
             if not t.name.startswith("[") and r > ours_most:
                 ours_busiest, ours_most = t.name, r
@@ -198,6 +212,7 @@ class LatenessProbe:
     def _refresh(self) -> None:
         self._refreshed = time.monotonic()
         names = self._names()
+        scan_cpus = _affinity(self._scan_tid)
         for tid in list(self._tasks):
             if tid not in names:
                 t = self._tasks.pop(tid)
@@ -213,6 +228,8 @@ class LatenessProbe:
                 continue
             run, wait = _read(fd)
             self._tasks[tid] = _Task(name, fd, run, wait, run)
+        for tid, t in self._tasks.items():
+            t.shares_cpu = not scan_cpus or bool(_affinity(tid) & scan_cpus)
 
     def _group_run(self) -> dict[str, int]:
         """CPU ns used since the start per name (threads of one name, a watched process's

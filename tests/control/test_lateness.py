@@ -99,6 +99,31 @@ def test_another_process_on_the_scan_threads_cpu_is_named_with_its_label() -> No
         assert {t for c, t, _ in rep.culprits if c == "cpu"} <= {"[burner]"}
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs to place the burner away from the scan")
+def test_a_process_placed_on_another_cpu_is_never_named_for_a_queued_scan() -> None:
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
+    p = ctx.Process(target=_burn, args=(stop,), daemon=True)
+    p.start()
+    cpus = sorted(os.sched_getaffinity(0))
+    old = os.sched_getaffinity(0)
+    try:
+        time.sleep(0.5)
+        os.sched_setaffinity(0, {cpus[-1]})  # the scan alone, the burner elsewhere (cell.engine.cpus)
+        os.sched_setaffinity(p.pid, {cpus[0]})
+        probe = LatenessProbe(late_us=100.0, watch={"burner": p.pid})
+        _run(lambda inp, now: OutputImage(), probe, cycles=300)
+        rep = probe.report()
+    finally:
+        os.sched_setaffinity(0, old)
+        stop.set()
+        p.join(3.0)
+        if p.is_alive():
+            p.kill()
+    assert rep.cpu_share.get("[burner]", 0.0) > 0.3  # it ran, the busiest task by far
+    assert ("cpu", "[burner]") not in {(c, t) for c, t, _ in rep.culprits}
+
+
 def test_planning_runs_in_a_long_enough_slack_and_its_offer_reaches_the_next_read_once() -> None:
     calls: list[int] = []
 
