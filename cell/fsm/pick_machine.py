@@ -527,6 +527,16 @@ class PickMachine:
     def _pct_for(self, mm_s: float) -> float:
         """The speed percent at which the robot cruises at ``mm_s`` (from the move-time model:
         a move twice as long takes L / v longer)."""
+        job = self.job
+        cruise = getattr(job.move_time, "cruise_mm_s", None) if job is not None and job.move_time is not None \
+            else (lambda k: 5000.0 * k)  # _trapezoid_s: reaches cruise over 1 m at every speed
+        slow, fast = (cruise(_MIN_SPEED_PCT / 100.0), cruise(1.0)) if cruise is not None else (None, None)
+        if slow is not None and fast is not None:
+            # a trapezoid cruises at v_max × speed: the bisection below has this closed form
+            # (the speed clamped to [1, 100] %: below 1 % every speed is as fast, the lowest one)
+            if mm_s < slow:
+                return _MIN_SCRIPT_SPEED_PCT
+            return min(100.0 * mm_s / fast, _MAX_SPEED_PCT)
         p0, p1, p2 = (0.0, 0.0, 0.0, 0.0), (1000.0, 0.0, 0.0, 0.0), (2000.0, 0.0, 0.0, 0.0)
         lo, hi = _MIN_SCRIPT_SPEED_PCT, _MAX_SPEED_PCT
         for _ in range(24):

@@ -44,6 +44,12 @@ class TrapezoidMoveTime:
         return cls(limits.v_max, min(limits.a_max, limits.d_max), limits.r_speed,
                    limits.r_accel, bool(getattr(limits, "scurve", False)))
 
+    def cruise_mm_s(self, speed_scale: float = 1.0) -> float | None:
+        """The speed a straight move of 1 m or longer cruises at (the pick machine's speed for
+        a trace along the belt), or None where such a move would not reach it."""
+        v = self.v_max * min(max(speed_scale, 0.01), 1.0)
+        return v if 1000.0 * self.a_max * (0.5 if self.scurve else 1.0) >= v * v else None
+
     def __call__(self, p0: Sequence[float], p1: Sequence[float], speed_scale: float = 1.0,
                  accel_scale: float = 1.0) -> float:
         k = min(max(speed_scale, 0.01), 1.0)

@@ -294,3 +294,24 @@ def test_an_open_guard_is_allowed_while_idle_and_refuses_the_start(cfg) -> None:
     assert ctl.cell.current is CellState.IDLE  # jogging and maintenance with the guard open
     ctl.step(replace(io.read(), safety=open_guard, commands=(cmd(K.START),)), 2 * MS)
     assert ctl.cell.current is CellState.FAULT and ctl.cell.fault.reason is FaultReason.GUARD_OPEN
+
+
+def test_the_trace_speed_of_a_trapezoid_is_its_closed_form_and_agrees_with_the_search() -> None:
+    """The speed percent at which the robot cruises at the belt's speed: closed form for a
+    trapezoid model, the bisection for any other; the two agree within its resolution (but
+    at exactly 1 %, where the speed clamp makes every lower speed as fast and rounding decides)."""
+    from types import SimpleNamespace
+
+    from cell.fsm.pick_machine import PickMachine, PickTuning
+    from cell.track.movetime import TrapezoidMoveTime
+
+    m = PickMachine(PickTuning())
+    for model in (TrapezoidMoveTime(5000.0, 50000.0), TrapezoidMoveTime(3000.0, 20000.0, scurve=True)):
+        opaque = SimpleNamespace(move_time=lambda p0, p1, k, _m=model: _m(p0, p1, k))  # no closed form
+        for mm_s in (1.0, 0.0099 * model.v_max, 0.0101 * model.v_max, 104.0, 0.37 * model.v_max, model.v_max, 2 * model.v_max):
+            m.job = SimpleNamespace(move_time=model)  # type: ignore[assignment]
+            fast = m._pct_for(mm_s)
+            m.job = opaque  # type: ignore[assignment]
+            assert abs(fast - m._pct_for(mm_s)) < 1e-5, (model.v_max, mm_s)
+    m.job = SimpleNamespace(move_time=TrapezoidMoveTime(5000.0, 50000.0))  # type: ignore[assignment]
+    assert m._pct_for(104.0) == 100.0 * 104.0 / 5000.0
