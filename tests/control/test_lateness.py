@@ -72,7 +72,9 @@ def _burn(stop) -> None:  # noqa: ANN001
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 1 or 0 not in os.sched_getaffinity(0), reason="needs CPU 0")
-def test_another_process_on_the_scan_threads_cpu_is_named_with_its_label() -> None:
+def _beside_a_burner(scan_cpu: int, burner_cpu: int, cycles: int):  # noqa: ANN202
+    """An empty scan on ``scan_cpu`` with a CPU-bound process on ``burner_cpu`` (both pinned:
+    on a busy host the burner would move away); the probe's report."""
     ctx = mp.get_context("spawn")
     stop = ctx.Event()
     p = ctx.Process(target=_burn, args=(stop,), daemon=True)
@@ -80,17 +82,22 @@ def test_another_process_on_the_scan_threads_cpu_is_named_with_its_label() -> No
     old = os.sched_getaffinity(0)
     try:
         time.sleep(0.5)
-        os.sched_setaffinity(0, {0})  # the scan thread and the burner share one CPU
-        os.sched_setaffinity(p.pid, {0})  # (both pinned: on a busy host the burner would move away)
+        os.sched_setaffinity(0, {scan_cpu})
+        os.sched_setaffinity(p.pid, {burner_cpu})
         probe = LatenessProbe(late_us=100.0, watch={"burner": p.pid})
-        _run(lambda inp, now: OutputImage(), probe, cycles=400)
-        rep = probe.report()
+        _run(lambda inp, now: OutputImage(), probe, cycles=cycles)
+        return probe.report()
     finally:
         os.sched_setaffinity(0, old)
         stop.set()
         p.join(3.0)
         if p.is_alive():
             p.kill()
+
+
+def test_another_process_on_the_scan_threads_cpu_is_named_with_its_label() -> None:
+    cpu = min(os.sched_getaffinity(0))
+    rep = _beside_a_burner(cpu, cpu, 400)  # the scan thread and the burner share one CPU
     assert rep.cpu_share.get("[burner]", 0.0) > 0.3  # it ran, on the scan's CPU
     if rep.late:  # the scheduler usually lets a sleeper in late behind a CPU hog
         assert rep.by_cause["cpu"] > 0
@@ -101,25 +108,8 @@ def test_another_process_on_the_scan_threads_cpu_is_named_with_its_label() -> No
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs to place the burner away from the scan")
 def test_a_process_placed_on_another_cpu_is_never_named_for_a_queued_scan() -> None:
-    ctx = mp.get_context("spawn")
-    stop = ctx.Event()
-    p = ctx.Process(target=_burn, args=(stop,), daemon=True)
-    p.start()
     cpus = sorted(os.sched_getaffinity(0))
-    old = os.sched_getaffinity(0)
-    try:
-        time.sleep(0.5)
-        os.sched_setaffinity(0, {cpus[-1]})  # the scan alone, the burner elsewhere (cell.engine.cpus)
-        os.sched_setaffinity(p.pid, {cpus[0]})
-        probe = LatenessProbe(late_us=100.0, watch={"burner": p.pid})
-        _run(lambda inp, now: OutputImage(), probe, cycles=300)
-        rep = probe.report()
-    finally:
-        os.sched_setaffinity(0, old)
-        stop.set()
-        p.join(3.0)
-        if p.is_alive():
-            p.kill()
+    rep = _beside_a_burner(cpus[-1], cpus[0], 300)  # the scan alone, the burner elsewhere (cell.engine.cpus)
     assert rep.cpu_share.get("[burner]", 0.0) > 0.3  # it ran, the busiest task by far
     assert ("cpu", "[burner]") not in {(c, t) for c, t, _ in rep.culprits}
 
