@@ -34,10 +34,17 @@ def vision_parts(cfg: Config, calibration: Any) -> tuple[Any, Any]:
     cam = calibration.camera
     R, t = np.asarray(cam.R, float), np.asarray(cam.t, float).ravel()
     centre = -R.T @ t  # camera centre in the board frame
+    # the filter's own size gate (against noise and absurd outlines) never drops an object that a
+    # recipe would take: a bag 210 mm across, within its recipe's 240, was lost here before
+    widest = max((r.width_range_mm[1] for r in cfg.recipes if math.isfinite(r.width_range_mm[1])), default=0.0)
+    longest = max((r.length_range_mm[1] for r in cfg.recipes if math.isfinite(r.length_range_mm[1])), default=0.0)
+    gate = FilterConfig()
     fcfg = FilterConfig(belt_direction_deg=math.degrees(calibration.result.theta),
                         belt_speed_mm_s=cfg.belt.nominal_speed_mm_s,
                         camera_centre_mm=(float(centre[0]), float(centre[1]), abs(float(centre[2]))),
-                        min_confidence=cfg.vision.min_confidence)
+                        min_confidence=cfg.vision.min_confidence,
+                        max_width_mm=max(gate.max_width_mm, widest),
+                        max_length_mm=max(gate.max_length_mm, longest))
     return fcfg, CameraPlane.of(cam.K, cam.dist, R, centre)
 
 

@@ -274,3 +274,23 @@ def test_each_frame_says_which_object_each_detection_joined():
     assert {d.track_id for d in sent} == set(first)
     f.update([], 5 * DT, SHAPE)
     assert f.frame_tracks == {}
+
+
+def test_the_cells_size_gate_keeps_every_object_a_recipe_would_take():
+    """The filter's size gate is against noise; the recipes say what is plausible. A bag 210 mm
+    across (its recipe takes up to 240) was dropped by the gate's 200 mm before."""
+    from dataclasses import replace
+
+    from cell.bench.simcalib import run_sim_calibration
+    from cell.config.loader import load_config
+    from cell.engine.live import vision_parts
+    from cell.sim.scenario import load_scenario
+
+    cfg = load_config()
+    fcfg, _ = vision_parts(cfg, run_sim_calibration(load_scenario("paper-clean"), 101).calib)
+    for r in cfg.recipes:
+        assert fcfg.max_width_mm >= r.width_range_mm[1] and fcfg.max_length_mm >= r.length_range_mm[1], r.category
+    f = TargetFilter(replace(fcfg, min_hits=1, emit="confirm", belt_direction_deg=0.0, belt_speed_mm_s=None,
+                             roi_across_mm=(-math.inf, math.inf), border_margin_px=0.0), p2p)
+    out = f.update([box_at(200, 150, w_mm=210.0, l_mm=254.0, label="bag", conf=0.99)], DT, SHAPE)
+    assert [d.label for d in out] == ["bag"] and out[0].width_mm > 200.0
