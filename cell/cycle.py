@@ -14,9 +14,9 @@ start-up and generation 0 is collected only when a scan leaves enough slack.
 from __future__ import annotations
 
 import ctypes
-import sys
 import gc
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -197,22 +197,17 @@ def set_timer_slack(ns: int = 1000) -> bool:
         return False
 
 
-def apply_realtime(priority: int, cpus: tuple[int, ...], tid: int = 0) -> list[str]:
-    """Best-effort SCHED_FIFO and CPU affinity for one thread (0: the calling one); returns log
-    lines for what was refused.  Linux applies both per thread, so the scan can have them and
-    the threads started before it keep theirs."""
-    notes: list[str] = []
-    if cpus:
-        try:
-            os.sched_setaffinity(tid, set(cpus))
-        except (OSError, ValueError) as exc:
-            notes.append(f"CPU affinity {list(cpus)} refused: {exc}")
-    if priority > 0:
-        try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-        except (OSError, AttributeError) as exc:
-            notes.append(f"real-time priority {priority} refused: {exc} (needs CAP_SYS_NICE or LimitRTPRIO)")
-    return notes
+def apply_realtime(priority: int, tid: int = 0) -> list[str]:
+    """Best-effort SCHED_FIFO for one thread (0: the calling one); returns log lines for what
+    was refused.  Linux applies it per thread, so the scan can have it and the threads started
+    before it keep theirs (their CPUs: ``cell.engine.cpus``)."""
+    if priority <= 0:
+        return []
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        return []
+    except (OSError, AttributeError) as exc:
+        return [f"real-time priority {priority} refused: {exc} (needs CAP_SYS_NICE or LimitRTPRIO)"]
 
 
 def apply_nice(nice: int, tid: int = 0) -> list[str]:
@@ -376,20 +371,17 @@ class ScanEngine:
         with ``hold_s``); returns when the sleep ended."""
         clock, spin = self.clock, self.spin_ns
         left = deadline - clock()
-        if left > spin:
+        slept = left > spin
+        if slept:
             queued = self._queued_ns()
             time.sleep((left - spin) / 1e9)
-            if hold_s:
-                sys.setswitchinterval(hold_s)
-            woke = clock()
-            if self.spin_max_ns:
-                # the time spent runnable behind other tasks is not a late wake-up: spinning
-                # would not help against it (under CFS it would only use up the scan's share)
-                self._note_overshoot(woke - (deadline - spin) - (self._queued_ns() - queued))
-        else:
-            if hold_s:
-                sys.setswitchinterval(hold_s)
-            woke = clock()
+        if hold_s:
+            sys.setswitchinterval(hold_s)
+        woke = clock()
+        if slept and self.spin_max_ns:
+            # the time spent runnable behind other tasks is not a late wake-up: spinning
+            # would not help against it (under CFS it would only use up the scan's share)
+            self._note_overshoot(woke - (deadline - spin) - (self._queued_ns() - queued))
         while clock() < deadline:
             pass
         return woke

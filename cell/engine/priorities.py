@@ -61,12 +61,12 @@ def apply_priorities(t: Timing, io_threads: Iterable[threading.Thread], log: Any
     with the cell's other threads (the vision worker, a co-located simulator)."""
     sys.setswitchinterval(t.gil_switch_us / 1e6)
     placement = place_cpus(t, os.sched_getaffinity(0))
-    rt_refused = apply_realtime(t.rt_priority, ())
+    rt_refused = apply_realtime(t.rt_priority)
     refused = apply_placement(placement, neighbours) + rt_refused
     unniced = apply_nice(t.scan_nice) if not t.rt_priority or rt_refused else []
     io_threads = [th for th in io_threads if th.native_id]
     for th in io_threads:
-        notes = apply_realtime(t.io_rt_priority, (), th.native_id) if t.io_rt_priority else []
+        notes = apply_realtime(t.io_rt_priority, th.native_id) if t.io_rt_priority else []
         refused += notes
         if not t.io_rt_priority or notes:
             unniced += apply_nice(t.io_nice, th.native_id)

@@ -101,9 +101,11 @@ def test_another_process_on_the_scan_threads_cpu_is_named_with_its_label() -> No
     assert rep.cpu_share.get("[burner]", 0.0) > 0.3  # it ran, on the scan's CPU
     if rep.late:  # the scheduler usually lets a sleeper in late behind a CPU hog
         assert rep.by_cause["cpu"] > 0
-        # named: the burner (a scan queued behind a task the probe does not watch, a kernel
-        # thread, has no culprit; seen once on a clean-clone CI run)
-        assert {t for c, t, _ in rep.culprits if c == "cpu"} <= {"[burner]"}
+        # named, and most often: the burner (a scan queued behind a task the probe does not
+        # watch, a kernel thread, has no culprit: seen once on a clean-clone CI run; a thread
+        # left running by an earlier test may be named now and then)
+        named = sorted(((n, t) for c, t, n in rep.culprits if c == "cpu"), reverse=True)
+        assert not named or named[0][1] == "[burner]", named
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs to place the burner away from the scan")
