@@ -68,6 +68,38 @@ class InlineVision:
         return tuple(out)
 
 
+@dataclass(frozen=True)
+class RobotFault:
+    """Something that happens to one robot of the line during a run: ``estop`` (its zone's
+    e-stop pressed) or ``cut`` (its robot's connection lost), at ``at_s`` simulated seconds."""
+
+    robot: int
+    at_s: float
+    kind: str = "estop"
+
+    @classmethod
+    def parse(cls, text: str, names: tuple[str, ...]) -> "RobotFault":
+        """``r2@120:estop`` (robot name or number, seconds, estop | cut)."""
+        try:
+            who, rest = text.split("@", 1)
+            at, _, kind = rest.partition(":")
+            k = names.index(who) if who in names else int(who) - 1
+            f = cls(k, float(at), kind or "estop")
+        except ValueError:
+            raise ValueError(f"--fault {text!r}: write ROBOT@SECONDS[:estop|cut], e.g. r2@120:estop "
+                             f"(robots: {', '.join(names)})") from None
+        if not 0 <= f.robot < len(names) or f.kind not in ("estop", "cut") or f.at_s < 0:
+            raise ValueError(f"--fault {text!r}: robot must be one of {', '.join(names)}, the kind estop or cut, "
+                             "the time >= 0")
+        return f
+
+    def apply(self, images: PlantImages) -> None:
+        if self.kind == "estop":
+            images.press_estop(self.robot)
+        else:
+            images.cut_robot(self.robot)
+
+
 def sim_config(cfg: Config, scenario: Scenario, policy: str | None) -> Config:
     """The controller's configuration for a scenario: belt setpoint for its speed, the policy."""
     max_speed = 500.0  # the reference drive: 30 m/min at 100 %
@@ -99,9 +131,11 @@ class LockstepCell:
                  keep_events: bool = False):
         self.cfg = sim_config(cfg, scenario, policy)
         self.scenario = scenario
-        self.sim = LockstepPlant.build(scenario, seed=seed, render=True, start_belt=False)
+        offsets = tuple(p.offset_mm for p in self.cfg.robots)
+        self.sim = LockstepPlant.build(scenario, seed=seed, render=True, start_belt=False, robot_offsets=offsets)
         # planning as the live cell does it: the search after each scan, its offer the next input
-        self.ctl = Controller(self.cfg, TrackingPlanner(self.cfg, calibration.result, deferred=True), calibrated=True)
+        self.ctl = Controller(self.cfg, TrackingPlanner(self.cfg, calibration if len(offsets) > 1 else calibration.result,
+                                                        deferred=True), calibrated=True)
         self.images = PlantImages(self.sim, self.cfg)
         self.link = self.images.link
         self.vision = InlineVision(self.cfg, calibration, detector, processing_ms)
@@ -124,12 +158,15 @@ class LockstepCell:
         if self.keep_events and out.events:
             self.events.extend(out.events)
 
-    def run(self, seconds: float, on_events: Any = None) -> LockstepRun:
+    def run(self, seconds: float, on_events: Any = None, faults: tuple["RobotFault", ...] = ()) -> LockstepRun:
         wall0 = time.perf_counter()
         end = self.now + int(seconds * 1e9)
         first = self.scans == 0
+        due = sorted(faults, key=lambda f: f.at_s)
         while self.now < end:
             self.now += self.period
+            while due and due[0].at_s * 1e9 <= self.now:
+                due.pop(0).apply(self.images)
             self.sim.advance(self.now)
             inp = self.read(self.now)
             if first:
@@ -139,10 +176,10 @@ class LockstepCell:
                 inp = replace(inp, plan=self._offer)
             out = self.ctl.step(inp, self.now)
             self.write(out, self.now)
-            self._offer = self.ctl.propose(inp.robot, self.now + self.period)
+            self._offer = self.ctl.propose(inp, self.now + self.period)
             if on_events is not None and out.events:
                 on_events(out.events)
             self.scans += 1
-        return LockstepRun(self.scans, self.now / 1e9, time.perf_counter() - wall0, self.link.refused,
-                           self.link.errors, self.vision.frames, self.vision.infer_s, self.ctl, self.sim,
+        return LockstepRun(self.scans, self.now / 1e9, time.perf_counter() - wall0, self.images.refused,
+                           self.images.errors, self.vision.frames, self.vision.infer_s, self.ctl, self.sim,
                            self.events)

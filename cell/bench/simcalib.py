@@ -42,9 +42,10 @@ _POSES = [(-215, -190, 3), (-90, -200, -4), (35, -185, 5), (-215, 65, -6), (30, 
 @dataclass
 class SimCalibration:
     calib: CalibFile
-    touches: Touches
+    touches: Touches  # the first robot's
     camera_rms_px: float
     images_used: int
+    every_touches: tuple[Touches, ...] = ()  # every robot's, upstream first
 
 
 def _frame(sim: LockstepPlant, t: int) -> tuple[np.ndarray, int]:
@@ -94,8 +95,13 @@ def scenario_digest(scenario: Scenario) -> str:
 
 
 def run_sim_calibration(scenario: Scenario, seed: int, *, downstream_touches: int = 1, noise: str | None = None,
-                        method: str = "joint", speed_pct: float = 20.8) -> SimCalibration:
-    sim = LockstepPlant.build(scenario, seed=seed, render=True, start_belt=False, spawn=False)
+                        method: str = "joint", speed_pct: float = 20.8,
+                        robot_offsets: tuple[float, ...] = (0.0,), names: tuple[str, ...] = ()) -> SimCalibration:
+    """``robot_offsets``: robots along the belt (mm downstream of the first): the board is
+    photographed once, then carried on to each robot's upstream and downstream lines in turn,
+    where that robot touches it; each robot's touches are solved with the one E0."""
+    sim = LockstepPlant.build(scenario, seed=seed, render=True, start_belt=False, spawn=False,
+                              robot_offsets=robot_offsets)
     world = sim.world
     t = 0
     images = []
@@ -105,33 +111,43 @@ def run_sim_calibration(scenario: Scenario, seed: int, *, downstream_touches: in
         images.append((f"sim-{i:02d}", img))
     cam = calibrate(images, BoardSpec(), focal_px=scenario.camera.fx)  # nominal: the data sheet's
     e0 = sim.plant.sense(t)[0].count
-    t = _run_belt_until(sim, t, UPSTREAM_X_W, speed_pct)
-    up = np.array([world.jog_target(n, noise) for n in (1, 2, 3, 4)])
-    e1 = sim.plant.sense(t)[0].count
-    t = _run_belt_until(sim, t, DOWNSTREAM_X_W, speed_pct)
     idx = [1] if downstream_touches == 1 else [1, 2, 3, 4]
-    down = np.array([world.jog_target(n, noise) for n in idx])
-    e2 = sim.plant.sense(t)[0].count
-    touches = Touches(up_board=MARKERS, up_robot=up, down_board=MARKERS[[i - 1 for i in idx]], down_robot=down,
-                      e0=e0, e1=e1, e2=e2)
-    result = solve(touches, method)
+    all_touches: list[Touches] = []
+    for k, offset in enumerate(robot_offsets):
+        t = _run_belt_until(sim, t, UPSTREAM_X_W + offset, speed_pct)
+        up = np.array([world.jog_target(n, noise, robot=k) for n in (1, 2, 3, 4)])
+        e1 = sim.plant.sense(t)[0].count
+        t = _run_belt_until(sim, t, DOWNSTREAM_X_W + offset, speed_pct)
+        down = np.array([world.jog_target(n, noise, robot=k) for n in idx])
+        e2 = sim.plant.sense(t)[0].count
+        all_touches.append(Touches(up_board=MARKERS, up_robot=up, down_board=MARKERS[[i - 1 for i in idx]],
+                                   down_robot=down, e0=e0, e1=e1, e2=e2))
+    results = [solve(tc, method) for tc in all_touches]
     rms = float(np.mean([r.reproj_rms_px for r in cam.images if r.accepted]))
-    calib = CalibFile(result, cam.model, inputs={"source": f"simulator {scenario.name} seed {seed}",
-                                                 "scenario_digest": scenario_digest(scenario),
-                                                 "e0": e0, "e1": e1, "e2": e2})
-    return SimCalibration(calib, touches, rms, sum(1 for r in cam.images if r.accepted))
+    first = all_touches[0]
+    names = names or tuple(f"r{k + 1}" for k in range(len(robot_offsets)))
+    calib = CalibFile(results[0], cam.model, inputs={"source": f"simulator {scenario.name} seed {seed}",
+                                                     "scenario_digest": scenario_digest(scenario),
+                                                     "e0": e0, "e1": first.e1, "e2": first.e2},
+                      others=tuple(zip(names[1:], results[1:])))
+    return SimCalibration(calib, first, rms, sum(1 for r in cam.images if r.accepted), tuple(all_touches))
 
 
-def chain_error(calib: CalibFile, scenario: Scenario, grid_step_mm: float = 50.0) -> dict[str, Any]:
+def chain_error(calib: CalibFile, scenario: Scenario, grid_step_mm: float = 50.0, *, robot: int = 0,
+                offset_mm: float = 0.0) -> dict[str, Any]:
     """Judge (truth side): pixels over the whole pick window → robot frame, vs the true point.
 
     A belt point seen at pixel (u, v) when the encoder read E is carried by the chain to where
     the belt has moved it when the encoder reads E'; the simulator knows where that point truly
-    is.  The grid spans the pick window along the belt and the belt's width.
-    """
-    g = scenario.truth
+    is.  The grid spans the pick window along the belt and the belt's width.  ``robot``: the
+    robot ``offset_mm`` down the line, its window and its frame, by the chain the tracker uses
+    (the line's belt coordinates from the first robot's solve, this robot's T_B^R)."""
+    from cell.sim.scenario import robot_geometry
+
+    g = robot_geometry(scenario.truth, robot, offset_mm)
     cam = calib.camera
-    res = calib.result
+    res = calib.results()[robot]
+    line = calib.result
     from cell.sim.camera import CameraModel as TrueCamera
 
     true_cam = TrueCamera(g.camera)
@@ -143,12 +159,16 @@ def chain_error(calib: CalibFile, scenario: Scenario, grid_step_mm: float = 50.0
             uv = true_cam.project(np.array([[x_w, y_w, 0.0]]))[0]
             if not (0 <= uv[0] < g.camera.width and 0 <= uv[1] < g.camera.height):
                 continue
-            for travel in np.arange(UPSTREAM_X_W - x_w, DOWNSTREAM_X_W - x_w + 1e-9, 150.0):
+            up, down = UPSTREAM_X_W + offset_mm, DOWNSTREAM_X_W + offset_mm
+            for travel in np.arange(up - x_w, down - x_w + 1e-9, 150.0):
                 counts = travel / ke_true
                 board = cam.pixel_to_board(np.array([uv]))[0]
-                p = res.predict(np.array([[board[0], board[1], 0.0]]), res.Ke * counts)[0]
+                c, s_ = math.cos(line.theta), math.sin(line.theta)
+                bx = c * board[0] + s_ * board[1] + line.Ke * counts
+                by = -s_ * board[0] + c * board[1]
+                p = (res.T_BR @ np.array([bx, by, 0.0, 1.0]))[:3]
                 truth = g.to_robot(np.array([x_w + travel, y_w, 0.0]))
-                if not (UPSTREAM_X_W <= x_w + travel <= DOWNSTREAM_X_W):
+                if not (up <= x_w + travel <= down):
                     continue
                 errs.append(float(np.linalg.norm(p[:3] - truth)))
     a = np.array(errs)

@@ -25,9 +25,45 @@ def _attempted(pick: dict[str, Any]) -> bool:
     return bool(pick.get("actuated")) or any(k == "grasp" for k, _ in pick["phases_ms"])
 
 
+def _line_check(timeline: list[tuple[str, int, str]], picks: list[dict[str, Any]]) -> dict[str, int]:
+    """From the cell's own events: pick starts on a target another robot's pick was still on,
+    and targets picked (successfully) more than once."""
+    running: dict[int, str] = {}
+    twice = 0
+    for kind, tid, robot in timeline:
+        if kind == "start":
+            twice += tid in running and running[tid] != robot
+            running[tid] = robot
+        elif running.get(tid) == robot:
+            del running[tid]
+    ok: dict[int, int] = {}
+    for p in picks:
+        if p["result"] == "ok":
+            ok[p["target"]] = ok.get(p["target"], 0) + 1
+    return {"assigned_twice": twice, "picked_twice": sum(1 for n in ok.values() if n > 1)}
+
+
+def _per_robot(names: tuple[str, ...], picks: list[dict[str, Any]], records: list[dict[str, Any]],
+               bin_for_label: dict[str, int], hours: float) -> dict[str, dict[str, Any]]:
+    """Each robot's figures: its own count (pick.done) and the truth's (what it binned)."""
+    out: dict[str, dict[str, Any]] = {}
+    labels = {r["oid"]: r["label"] for r in records if r["kind"] == "spawn"}
+    for k, name in enumerate(names):
+        mine = [p for p in picks if p.get("robot", names[0]) == name]
+        binned = [r for r in records if r["kind"] == "fate" and r["fate"] == "binned" and r.get("robot", 0) == k]
+        right = sum(1 for r in binned if bin_for_label.get(labels.get(r["oid"], "")) == r.get("bin"))
+        out[name] = {"picks": len(mine), "picks_ok": sum(1 for p in mine if p["result"] == "ok"),
+                     "binned": len(binned), "successful": right,
+                     "picks_per_hour": right / hours if hours else 0.0}
+    return out
+
+
 def run_sort_bench(cfg: Config, scenario_name: str, *, policy: str = "intercept", minutes: float = 10.0,
                    seed: int | None = None, detector: str = "classical", calib_seed: int = 101,
-                   truth_out: str | None = None) -> dict[str, Any]:
+                   truth_out: str | None = None, faults: tuple[Any, ...] = (),
+                   calibration: Any = None) -> dict[str, Any]:
+    """``cfg`` may have several robots along the belt (``robots:`` or ``replicate``); each is
+    calibrated in the simulator (``calibration``: one made before, for the same robots)."""
     from cell.bench.lockstep import LockstepCell
     from cell.bench.simcalib import chain_error, run_sim_calibration
     from cell.sim import truth as truth_mod
@@ -35,16 +71,27 @@ def run_sort_bench(cfg: Config, scenario_name: str, *, policy: str = "intercept"
 
     sc = load_scenario(scenario_name)
     seed = sc.seed if seed is None else seed
-    cal = run_sim_calibration(sc, calib_seed)
+    offsets = tuple(p.offset_mm for p in cfg.robots)
+    names = tuple(p.name for p in cfg.robots)
+    cal = calibration or run_sim_calibration(sc, calib_seed, robot_offsets=offsets, names=names)
     cell = LockstepCell(cfg, sc, cal.calib, seed=seed, policy=policy, detector=detector)
     picks: list[dict[str, Any]] = []
+    timeline: list[tuple[str, int, str]] = []  # (start | done, target, robot)
+    stopped: list[dict[str, Any]] = []
 
     def on_events(events: tuple) -> None:
         for e in events:
             if e.name == "pick.done":
-                picks.append(e.as_dict())
+                d = e.as_dict()
+                picks.append(d)
+                timeline.append(("done", d["target"], str(d.get("robot", names[0]))))
+            elif e.name == "pick.start":
+                d = e.as_dict()
+                timeline.append(("start", d["target"], str(d.get("robot", names[0]))))
+            elif e.name == "robot.stopped":
+                stopped.append({**e.as_dict(), "t_s": cell.now / 1e9})
 
-    run = cell.run(minutes * 60.0, on_events=on_events)
+    run = cell.run(minutes * 60.0, on_events=on_events, faults=faults)
     records = cell.sim.world.truth.records
     if truth_out:
         write_text_atomic(truth_out, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
@@ -90,6 +137,9 @@ def run_sort_bench(cfg: Config, scenario_name: str, *, policy: str = "intercept"
         "calibration": {"chain": chain_error(cal.calib, sc), "camera_rms_px": cal.camera_rms_px,
                         "method": cal.calib.result.method},
         "limits": {"speed_mm_s": cell.cfg.robot.max_speed_mm_s, "accel_mm_s2": cell.cfg.robot.max_accel_mm_s2},
+        "robots": _per_robot(names, picks, records, bin_for_label, hours),
+        "line": {**_line_check(timeline, picks), "robots": len(names), "offsets_mm": list(offsets),
+                 "stopped": stopped, "degraded": cell.cfg.degraded},
         "wall_s": run.wall_s, "realtime_factor": run.sim_s / run.wall_s if run.wall_s else math.nan,
         "host": f"{platform.node()} {os.cpu_count()} cores {platform.machine()}",
     }
@@ -109,6 +159,16 @@ def _print(d: dict[str, Any]) -> None:
     print(f"  cell's own count   {sr['success_rate']:8.1%}     ({sr['picks_ok']}/{sr['grasps']} grasps; "
           f"failures {sr['failures']})")
     print(f"  workspace refusals {d['workspace_refusals']}, robot error replies {d['robot_error_replies']}")
+    line = d["line"]
+    if line["robots"] > 1:
+        print(f"  line of {line['robots']} robots (at +" + ", +".join(f"{o:g}" for o in line["offsets_mm"])
+              + f" mm): assigned to two robots at once {line['assigned_twice']}, picked twice {line['picked_twice']}")
+        for name, r in d["robots"].items():
+            print(f"    {name:<4} successful picks/h {r['picks_per_hour']:7.0f}   binned {r['binned']:4d} "
+                  f"(right bin {r['successful']}), the cell's count {r['picks_ok']}/{r['picks']} picks")
+        for st in line["stopped"]:
+            print(f"    {st['robot']} stopped at {st['t_s']:.1f} s ({st['reason']}: {st['detail']}); "
+                  f"sorting on: {', '.join(st['running']) or 'none'}")
     print("  by category:        objects  success   rate  attempted  missed dropped broken wrong_bin")
     for k, c in d["by_category"].items():
         print(f"    {k:<16} {c['objects']:8d} {c['success']:8d} {c['rate']:6.1%} {c['attempted']:9d} "
@@ -124,14 +184,70 @@ def compare_policies(cfg: Config, scenario_name: str, **kw: Any) -> dict[str, An
     return {**runs, "ratio": runs["intercept"]["successful"] / base if base else None}
 
 
+def _parse_fault(text: str, cfg: Config) -> Any:
+    from cell.bench.lockstep import RobotFault
+
+    return RobotFault.parse(text, tuple(p.name for p in cfg.robots))
+
+
 def _writable_folder(path: str) -> bool:
     folder = os.path.dirname(os.path.abspath(path))
     return os.path.isdir(folder) and os.access(folder, os.W_OK)
 
 
+def compare_robots(cfg: Config, scenario_name: str, *, faults: tuple[Any, ...] = (), **kw: Any) -> dict[str, Any]:
+    """The line of ``cfg``'s robots and its first robot alone, on the same scenario, seed and
+    calibration (the first robot's calibration is the line's first): the ratio of successful picks."""
+    from dataclasses import replace as _replace
+
+    from cell.bench.simcalib import run_sim_calibration
+    from cell.config.robots import Line
+    from cell.sim.scenario import load_scenario
+
+    sc = load_scenario(scenario_name)
+    cal = run_sim_calibration(sc, kw.pop("calib_seed", 101), robot_offsets=tuple(p.offset_mm for p in cfg.robots),
+                              names=tuple(p.name for p in cfg.robots))
+    one_cfg = _replace(cfg, line=Line(cfg.robots[:1]))
+    one = run_sort_bench(one_cfg, scenario_name, calibration=cal, **kw)
+    line = run_sort_bench(cfg, scenario_name, calibration=cal, faults=faults, **kw)
+    base = one["successful"]
+    return {"one_robot": one, "line": line, "ratio": line["successful"] / base if base else None}
+
+
+def _line_cfg(cfg: Config, args: argparse.Namespace) -> Config:
+    if args.robots is None:
+        return cfg
+    from cell.config.robots import replicate
+
+    return replicate(cfg, args.robots, args.spacing_mm, degraded=not args.line_stops)
+
+
 def main(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config)
+    try:
+        cfg = _line_cfg(load_config(args.config), args)
+        faults = tuple(_parse_fault(f, cfg) for f in args.fault)
+    except ValueError as exc:
+        print(f"cell bench sort: {exc}", file=sys.stderr)
+        return 2
     kw = dict(minutes=args.minutes, seed=args.seed, detector=args.detector)
+    if len(cfg.robots) > 1 and args.policy != "both":
+        if args.truth_out:
+            print("cell bench sort: --truth-out takes one robot count; drop it, or run one line without --robots",
+                  file=sys.stderr)
+            return 2
+        d = compare_robots(cfg, args.scenario, faults=faults, policy=args.policy, **kw)
+        if args.json:
+            print(dumps(d, default=float))
+        else:
+            _print(d["one_robot"])
+            _print(d["line"])
+            ratio = "n/a (one robot sorted nothing)" if d["ratio"] is None else f"{d['ratio']:.2f}x"
+            print(f"{len(cfg.robots)} robots / 1 robot successful picks: {ratio} ({d['line']['successful']} / "
+                  f"{d['one_robot']['successful']}, same scenario, seed and calibration)")
+        return 0
+    if faults:
+        print("cell bench sort: --fault needs a line of robots (--robots N or a robots: section)", file=sys.stderr)
+        return 2
     if args.policy == "both":
         if args.truth_out:
             print("cell bench sort: --truth-out takes one policy; drop it or choose --policy intercept|baseline",
@@ -170,6 +286,15 @@ def register_bench(bench: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--detector", choices=("classical", "onnx"), default="classical")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--robots", type=int, default=None, metavar="N",
+                   help="N robots along the belt (copies of the configured one, --spacing-mm apart); also runs the "
+                        "first alone on the same seed and calibration and reports the ratio")
+    p.add_argument("--spacing-mm", type=float, default=1200.0, help="distance between neighbouring robots (mm)")
+    p.add_argument("--fault", action="append", default=[], metavar="ROBOT@S[:KIND]",
+                   help="stop one robot during the line's run, e.g. r2@120:estop (its zone's e-stop) or r1@60:cut "
+                        "(its robot's connection lost); repeatable")
+    p.add_argument("--line-stops", action="store_true",
+                   help="with --robots: one robot's fault stops the line (default: the others sort on)")
     p.add_argument("--truth-out", metavar="FILE", default=None,
                    help="write the simulator's truth log as JSON lines (one policy only): two runs with the same "
                         "seed give the same file")

@@ -40,6 +40,13 @@ class CalibFile:
     validation: dict[str, Any] | None = None
     encoder_wrap: float | None = None
     path: str = ""
+    # the second robot along the line and the ones after it: (name, its own touch solve); the
+    # camera, the belt direction and Ke are the line's, each robot has its T_B^R, L1 and L2
+    others: tuple[tuple[str, CalibResult], ...] = ()
+
+    def results(self) -> tuple[CalibResult, ...]:
+        """Every robot's result, upstream first."""
+        return (self.result, *(r for _, r in self.others))
 
 
 def _software() -> str:
@@ -51,25 +58,31 @@ def _software() -> str:
         return "cell (source tree)"
 
 
+def _result_dict(r: CalibResult, wrap: float | None) -> dict[str, Any]:
+    return {"T_BR": r.T_BR.tolist(), "T_UR": r.T_UR.tolist(), "theta_deg": math.degrees(r.theta),
+            "Ke": r.Ke, "L1": r.L1, "L2": r.L2, "e0": r.e0, "e1": r.e1, "e2": r.e2, "encoder_wrap": wrap}
+
+
 def to_dict(cf: CalibFile) -> dict[str, Any]:
     r = cf.result
-    return {
+    d = {
         "format": FORMAT,
         "version": VERSION,
         "created_utc": cf.created_utc or _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "software": cf.software or _software(),
         "method": r.method,
-        "result": {
-            "T_BR": r.T_BR.tolist(), "T_UR": r.T_UR.tolist(), "theta_deg": math.degrees(r.theta),
-            "Ke": r.Ke, "L1": r.L1, "L2": r.L2, "e0": r.e0, "e1": r.e1, "e2": r.e2,
-            "encoder_wrap": cf.encoder_wrap,
-        },
+        "result": _result_dict(r, cf.encoder_wrap),
         "camera": cf.camera.to_dict() if cf.camera else None,
         "residuals": [asdict(x) for x in r.residuals],
         "warnings": list(r.warnings),
         "validation": cf.validation,
         "inputs": cf.inputs,
     }
+    if cf.others:
+        d["robots"] = [{"name": name, "method": o.method, "result": _result_dict(o, cf.encoder_wrap),
+                        "residuals": [asdict(x) for x in o.residuals], "warnings": list(o.warnings)}
+                       for name, o in cf.others]
+    return d
 
 
 def write_calibration(path: str | Path, cf: CalibFile) -> Path:
@@ -165,6 +178,38 @@ def from_dict(d: Any, src: str = "(calibration)") -> CalibFile:
         raise CalibFileError(f"{src}: version: {ver} was written by a newer cell (this one reads <= {VERSION})")
     if ver < 1:
         raise CalibFileError(f"{src}: version: {ver} is not a valid version")
+    result, wrap = _result_from(d, src)
+    others = []
+    for i, o in enumerate(_list(src, d, "robots")):
+        osrc = f"{src}: robots[{i}]"
+        if not isinstance(o, dict) or not isinstance(o.get("name"), str) or not o["name"]:
+            raise CalibFileError(f"{osrc}: must be a mapping with the robot's name and its result")
+        others.append((o["name"], _result_from(o, osrc)[0]))
+    cam = None
+    cd = d.get("camera")
+    if cd is not None:
+        cs = f"{src}: camera"
+        if not isinstance(cd, dict):
+            raise CalibFileError(f"{cs}: must be a mapping")
+        K = _matrix(cs, cd, "K", (3, 3))
+        if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0):
+            raise CalibFileError(f"{cs}: K: not a camera matrix (fx, fy > 0, last row [0, 0, 1])")
+        dist = _vector(cs, cd, "dist", (4, 5, 8, 12, 14))  # OpenCV's distortion models
+        R = _matrix(cs, cd, "R_board", (3, 3))
+        _rotation(cs, "R_board", R)
+        t = _matrix(cs, cd, "t_board_mm", (3,))
+        size = cd.get("image_size")
+        if not (isinstance(size, list) and len(size) == 2
+                and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
+            raise CalibFileError(f"{cs}: image_size: must be [width, height] in pixels, got {size!r}")
+        rms = _number(cs, cd, "rms_px") if cd.get("rms_px") is not None else 0.0
+        cam = CameraModel(K, dist, (size[0], size[1]), R, t, rms)
+    return CalibFile(result, cam, str(d.get("created_utc", "")), str(d.get("software", "")),
+                     _mapping(src, d, "inputs"), _mapping(src, d, "validation") or None, wrap, src, tuple(others))
+
+
+def _result_from(d: dict[str, Any], src: str) -> tuple[CalibResult, float | None]:
+    """One robot's touch solve (``result``, ``method``, ``residuals``, ``warnings`` of ``d``)."""
     res = d.get("result")
     if not isinstance(res, dict):
         raise CalibFileError(f"{src}: result: missing or not a mapping")
@@ -191,28 +236,8 @@ def from_dict(d: Any, src: str = "(calibration)") -> CalibFile:
             raise CalibFileError(f"{src}: residuals[{i}]: malformed entry (needs name, stage, board_xy, "
                                  "vector_mm, norm_mm)") from None
     warnings = _list(src, d, "warnings")
-    result = CalibResult(method, T_BR, T_UR, theta, Ke, L1, L2, e0, e1, e2, residuals, [str(w) for w in warnings])
-    cam = None
-    cd = d.get("camera")
-    if cd is not None:
-        cs = f"{src}: camera"
-        if not isinstance(cd, dict):
-            raise CalibFileError(f"{cs}: must be a mapping")
-        K = _matrix(cs, cd, "K", (3, 3))
-        if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0):
-            raise CalibFileError(f"{cs}: K: not a camera matrix (fx, fy > 0, last row [0, 0, 1])")
-        dist = _vector(cs, cd, "dist", (4, 5, 8, 12, 14))  # OpenCV's distortion models
-        R = _matrix(cs, cd, "R_board", (3, 3))
-        _rotation(cs, "R_board", R)
-        t = _matrix(cs, cd, "t_board_mm", (3,))
-        size = cd.get("image_size")
-        if not (isinstance(size, list) and len(size) == 2
-                and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
-            raise CalibFileError(f"{cs}: image_size: must be [width, height] in pixels, got {size!r}")
-        rms = _number(cs, cd, "rms_px") if cd.get("rms_px") is not None else 0.0
-        cam = CameraModel(K, dist, (size[0], size[1]), R, t, rms)
-    return CalibFile(result, cam, str(d.get("created_utc", "")), str(d.get("software", "")),
-                     _mapping(src, d, "inputs"), _mapping(src, d, "validation") or None, wrap, src)
+    return CalibResult(method, T_BR, T_UR, theta, Ke, L1, L2, e0, e1, e2, residuals,
+                       [str(w) for w in warnings]), wrap
 
 
 def _syntax(exc: Exception) -> str:

@@ -21,6 +21,7 @@ from cell.config import lines as lines_section
 from cell.config import paths as paths_section
 from cell.config import policy as policy_section
 from cell.config import robot as robot_section
+from cell.config import robots as robots_section
 from cell.config import sim as sim_section
 from cell.config import timing as timing_section
 from cell.config import web as web_section
@@ -37,6 +38,7 @@ from cell.config.paths import Paths
 from cell.config.policy import Policy
 from cell.config.recipes import CATEGORY_TOOLS, Recipe, load_recipes
 from cell.config.robot import Kinematics, Robot, Workspace
+from cell.config.robots import Line, RobotPlace
 from cell.config.sim import Sim
 from cell.config.timing import Timing
 from cell.config.web import Web
@@ -44,8 +46,8 @@ from cell.config.tools import MAX_OPENING_MM, Tool, Tools
 from cell.config.vision import Vision
 
 __all__ = ["Belt", "Bin", "Bus", "CATEGORY_TOOLS", "CameraSpec", "Config", "ConfigError", "ConveyorSpec",
-           "DEFAULT_CONFIG", "DeviceSpec", "EncoderSpec", "GripperSpec", "Kinematics", "Lines", "MAX_OPENING_MM",
-           "ModbusDeviceSpec", "Paths", "Policy", "Recipe", "RobotSpec", "Robot", "SafetySpec", "Sim", "Timing",
+           "DEFAULT_CONFIG", "DeviceSpec", "EncoderSpec", "GripperSpec", "Kinematics", "Line", "Lines", "MAX_OPENING_MM",
+           "ModbusDeviceSpec", "Paths", "Policy", "Recipe", "RobotPlace", "RobotSpec", "Robot", "SafetySpec", "Sim", "Timing",
            "Tool", "Tools", "VacuumSpec", "Vision", "Workspace", "load_config", "load_recipes", "summary"]
 
 DEFAULT_CONFIG = Path("cell.yaml")
@@ -70,6 +72,19 @@ class Config:
     sim: Sim
     recipes: tuple[Recipe, ...] = field(default=())
     web: Web = field(default_factory=lambda: Web(False, "127.0.0.1", 8470, None, 4.0, 4.0, True))
+    line: Line | None = None  # the robots along the belt (None: one, from robot/tools/bins; see ``robots``)
+
+    @property
+    def robots(self) -> tuple[RobotPlace, ...]:
+        """Every robot along the belt, upstream first (the first is ``robot``/``tools``/``bins``)."""
+        if self.line is not None:
+            return self.line.robots
+        return robots_section.single(self.robot, self.tools, self.bins, self.devices).robots
+
+    @property
+    def degraded(self) -> bool:
+        """May the line sort on with a robot faulted?"""
+        return self.line is not None and self.line.degraded and len(self.line.robots) > 1
 
     @property
     def period_ns(self) -> int:
@@ -118,6 +133,7 @@ def load_config(path: Path | str = DEFAULT_CONFIG, *, with_recipes: bool = True,
     sim = sim_section.load(top)
     web = web_section.load(top, base)
     devices = devices_section.with_belt(devices, belt)
+    line, devices = robots_section.load(top, robot, tools, bins, devices, lines.downstream_mm)
     top.finish()
     recipes: tuple[Recipe, ...] = ()
     if with_recipes and not problems.items:
@@ -125,7 +141,7 @@ def load_config(path: Path | str = DEFAULT_CONFIG, *, with_recipes: bool = True,
     problems.raise_if_any()
     return Config(file=str(path), name=name, timing=timing, buses=buses, devices=devices, belt=belt,
                   lines=lines, robot=robot, tools=tools, bins=bins, vision=vision, policy=policy,
-                  paths=paths, sim=sim, recipes=recipes, web=web)
+                  paths=paths, sim=sim, recipes=recipes, web=web, line=line)
 
 
 def summary(cfg: Config) -> str:
@@ -136,6 +152,9 @@ def summary(cfg: Config) -> str:
              f"  devices: " + ", ".join(f"{d.name}:{d.kind}" for d in cfg.devices.values()),
              f"  belt {cfg.belt.nominal_speed_mm_s:g} mm/s, lines L1={cfg.lines.upstream_mm:g} L2={cfg.lines.downstream_mm:g} mm",
              f"  bins: " + ", ".join(cfg.bins),
+             f"  robots along the belt: " + ", ".join(f"{p.name} (+{p.offset_mm:g} mm: "
+                                                       + ", ".join(p.devices.values()) + ")" for p in cfg.robots)
+             + (", degraded running allowed" if cfg.degraded else ""),
              f"  policy {cfg.policy.name}, detector {cfg.vision.detector}",
              f"  recipes ({len(cfg.recipes)}):"]
     for r in cfg.recipes:

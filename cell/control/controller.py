@@ -12,11 +12,12 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from cell.config.loader import CameraSpec, Config, Recipe, RobotSpec
+from cell.control.station import Station, StationFault, estop, guard_open, station_problem
 from cell.fsm.cell_machine import CellMachine, CellState, FaultReason
 from cell.fsm.pick_machine import PickJob, PickMachine, PickOutcome, PickTuning, outcome_event
 from cell.core.image import (JOG_VALUES, Command, CommandKind, ConveyorOut, Event, GripperMode, GripperOut, Health,
                              InputImage, JogAction, Lamps, OutputImage, PlanOffer, RobotCommand, RobotIn,
-                             RobotOp)
+                             RobotOp, StationOut)
 
 
 class Planner(Protocol):
@@ -45,7 +46,7 @@ class CalibrationSession:
     captures: int = 0
 
 
-_DEVICE_FIELDS = ("encoder", "conveyor", "gripper", "vacuum", "robot", "safety")
+_LINE_DEVICES = ("encoder", "conveyor")  # the line's own; each robot's are in cell.control.station
 _JOG_AXES = {"x": 0, "y": 1, "z": 2, "r": 3}
 _MAX_JOG_MM = 100.0
 # a jog move is answered once the robot driver has sent it (acked_seq) or refused it; a move
@@ -76,15 +77,24 @@ class Controller:
         self.planner = planner
         self.calibrated = calibrated
         self.cell = CellMachine()
-        t = cfg.robot
-        self.pick = PickMachine(PickTuning(travel_speed_pct=t.travel_speed_pct,
-                                           approach_speed_pct=t.approach_speed_pct,
-                                           state_timeout_ms=cfg.timing.pick_timeout_ms,
-                                           empty_below_mm=cfg.tools.empty_below_mm,
-                                           command_latency_ms=_command_latency_ms(cfg)))
+        places = cfg.robots
+        robot_of = getattr(planner, "robot", None)
+        if len(places) > 1 and robot_of is None:
+            raise ValueError(f"{cfg.file}: {len(places)} robots along the line, but the planner plans for one")
+        self.stations: list[Station] = []
+        for k, place in enumerate(places):
+            t = place.robot
+            machine = PickMachine(PickTuning(travel_speed_pct=t.travel_speed_pct,
+                                             approach_speed_pct=t.approach_speed_pct,
+                                             state_timeout_ms=cfg.timing.pick_timeout_ms,
+                                             empty_below_mm=place.tools.empty_below_mm,
+                                             command_latency_ms=_command_latency_ms(cfg, place.devices.get("robot"))))
+            self.stations.append(Station(k, place.name, machine, planner if k == 0 else robot_of(k),
+                                         place.tools.max_opening_mm))
+        self.several = len(self.stations) > 1
+        self._proposer = 0  # the robot the next slack's planning is for first (round robin)
         cam = cfg.device(CameraSpec)
         self._frame_stale_ns = None if cam is None else int(cam.stale_ms * 1e6)
-        self.seq = 0
         self.belt = ConveyorOut()
         self._last_out = OutputImage()
         self.jog_gripper = GripperOut(GripperMode.IDLE, cfg.tools.max_opening_mm, 0.0)
@@ -100,20 +110,54 @@ class Controller:
         self.pending_jogs: list[PendingJog] = []
         planner.set_recipes(self.recipes)
 
+    @property
+    def pick(self) -> PickMachine:
+        """The first robot's pick machine (the only one of a one-robot cell)."""
+        return self.stations[0].pick
+
+    @property
+    def seq(self) -> int:
+        return self.stations[0].seq
+
+    @seq.setter
+    def seq(self, value: int) -> None:
+        self.stations[0].seq = value
+
+    @property
+    def busy(self) -> bool:
+        """A pick is running on some robot."""
+        return any(st.pick.busy for st in self.stations)
+
     # -- planning outside the scan ----------------------------------------------------------
-    def propose(self, robot: RobotIn, at_ns: int) -> PlanOffer | None:
+    def propose(self, latest: RobotIn | InputImage, at_ns: int) -> PlanOffer | None:
         """The planner's search for the next pick, for the scan at ``at_ns`` (the runtime calls
         it in the scan thread's slack, after a scan): its offer is that scan's ``inp.plan``.
-        Only while a pick may start; reads the controller, changes only the planner's gate."""
-        if self.cell.current is not CellState.RUN or self.pick.busy or self.pause_requested:
+        ``latest``: the latest input image (or, for a one-robot cell, its robot).  Only while a
+        pick may start; reads the controller, changes only the planners' gates.  With several
+        robots the idle ones are asked in turn, one offer per scan."""
+        if self.cell.current is not CellState.RUN or self.pause_requested:
             return None
-        propose = getattr(self.planner, "propose", None)  # a planner that plans in the step has none
-        return propose(robot, at_ns) if propose is not None else None
+        n = len(self.stations)
+        for i in range(n):
+            st = self.stations[(self._proposer + i) % n]
+            if st.pick.busy or st.fault is not None:
+                continue
+            propose = getattr(st.planner, "propose", None)  # a planner that plans in the step has none
+            if propose is None:
+                continue
+            robot = st.robot_in(latest) if isinstance(latest, InputImage) else latest
+            offer = propose(robot, at_ns)
+            if offer is not None:
+                self._proposer = (st.index + 1) % n
+                return offer
+        return None
 
     # -- the scan's logic ---------------------------------------------------------------------
     def step(self, inp: InputImage, now_ns: int) -> OutputImage:
         events: list[Event] = []
         robot: list[RobotCommand] = []
+        if self.several:
+            self._more_robot: list[list[RobotCommand]] = [[] for _ in self.stations[1:]]
         if self.pending_jogs:
             self._settle_jogs(inp, now_ns, events)
         for cmd in inp.commands:
@@ -123,7 +167,7 @@ class Controller:
         events.extend(self.planner.observe(inp, now_ns))
         if state is CellState.RUN:
             self._run(inp, now_ns, events, robot)
-        if self.pending_recipes is not None and not self.pick.busy:
+        if self.pending_recipes is not None and not self.busy:
             self.recipes = self.pending_recipes
             self.pending_recipes = None
             self.planner.set_recipes(self.recipes)
@@ -190,10 +234,19 @@ class Controller:
 
     def _reset(self, inp: InputImage, events: list[Event]) -> Verdict:
         cell = self.cell
+        if cell.current is not CellState.FAULT and any(st.fault is not None for st in self.stations):
+            back = self._clear_station_faults(inp, events)
+            still = [f"{st.name} ({st.fault.reason.value}: {st.fault.detail})" for st in self.stations
+                     if st.fault is not None]
+            if not back:
+                return False, "the cause is still present: " + ", ".join(still)
+            return True, f"{', '.join(back)} sorting again" + (f"; still stopped: {', '.join(still)}" if still else "")
         if cell.current is not CellState.FAULT:
             return False, f"the cell is not in fault ({cell.state}); nothing to reset"
         if not cell.try_reset(self._fault_cause_gone(inp)):
             return False, f"the fault's cause is still present ({self._fault_text()})"
+        for st in self.stations:  # from idle every robot starts afresh (a start checks them all)
+            st.fault = None
         events.append(Event("fault.reset", ()))
         return True, "fault cleared: the cell is idle"
 
@@ -202,19 +255,46 @@ class Controller:
         return "no reason" if f is None else f.reason.value + (f": {f.detail}" if f.detail else "")
 
     def _start_problem(self, inp: InputImage) -> tuple[FaultReason, str] | None:
-        if _estop(inp):
-            return FaultReason.ESTOP, "emergency stop pressed"
-        if _guard_open(inp):
-            return FaultReason.GUARD_OPEN, "the guard is open"
+        for st in self._line_stations():
+            dev = inp.station(st.index)
+            if estop(dev):
+                return FaultReason.ESTOP, f"{self._who(st)}emergency stop pressed"
+            if guard_open(dev):
+                return FaultReason.GUARD_OPEN, f"{self._who(st)}the guard is open"
         if not self.calibrated:
             return FaultReason.CALIBRATION_MISSING, "no valid calibration file"
         bad = self._unhealthy(inp)
         if bad is not None:
             return bad
+        if self.cfg.degraded:  # it may start with robots stopped, not with none able to sort
+            problems = [station_problem(inp.station(st.index), self._who(st)) for st in self.stations]
+            if all(p is not None for p in problems):
+                return problems[0][0], "no robot can sort: " + "; ".join(p[1] for p in problems if p)  # type: ignore[index]
         return None
 
+    def _line_stations(self) -> list[Station]:
+        """The robots whose faults are the line's: all of them, unless degraded running is
+        allowed (then only a fault of every robot stops the line)."""
+        return [] if self.cfg.degraded else self.stations
+
+    def _who(self, st: Station) -> str:
+        return f"{st.name}: " if self.several else ""
+
     def _unhealthy(self, inp: InputImage) -> tuple[FaultReason, str] | None:
-        for name in _DEVICE_FIELDS:
+        """The line's devices, then (without degraded running) every robot's."""
+        bad = self._line_unhealthy(inp)
+        if bad is not None:
+            return bad
+        for st in self._line_stations():
+            bad = station_problem(inp.station(st.index), self._who(st))
+            if bad is not None and bad[0] not in (FaultReason.ESTOP, FaultReason.GUARD_OPEN):
+                return bad
+        if inp.conveyor.fault_code:
+            return FaultReason.DEVICE_ERROR, f"conveyor drive fault code {inp.conveyor.fault_code}"
+        return None
+
+    def _line_unhealthy(self, inp: InputImage) -> tuple[FaultReason, str] | None:
+        for name in _LINE_DEVICES:
             dev = getattr(inp, name)
             if dev.health is Health.OK:
                 continue
@@ -223,15 +303,14 @@ class Controller:
                 reason = FaultReason.ROBOT_ERROR if name == "robot" else FaultReason.DEVICE_ERROR
                 return reason, f"{name}: {err or 'reports an error'}"
             return FaultReason.DEVICE_LOST, f"{name} is {dev.health.name.lower()}" + (f" ({err})" if err else "")
-        if inp.conveyor.fault_code:
-            return FaultReason.DEVICE_ERROR, f"conveyor drive fault code {inp.conveyor.fault_code}"
         return None
 
     def _fault_cause_gone(self, inp: InputImage) -> bool:
         f = self.cell.fault
         if f is None:
             return False
-        if _estop(inp) or (f.reason is FaultReason.GUARD_OPEN and _guard_open(inp)):
+        if any(estop(inp.station(st.index)) or (f.reason is FaultReason.GUARD_OPEN and guard_open(inp.station(st.index)))
+               for st in self._line_stations()):
             return False
         if f.reason in (FaultReason.DEVICE_LOST, FaultReason.DEVICE_ERROR, FaultReason.ROBOT_ERROR):
             return self._unhealthy(inp) is None
@@ -250,11 +329,12 @@ class Controller:
                                             ("advice", self.cell.fault.message()))))
 
     def _stop_motion(self, now: int, why: str, events: list[Event], robot: list[RobotCommand]) -> None:
-        if self.pick.busy:
-            self.pick.abort(now, why)
-            self._collect_outcome(now, events)
-        self.seq += 1
-        robot.append(RobotCommand(RobotOp.HALT, self.seq))
+        for st in self.stations:
+            if st.pick.busy:
+                st.pick.abort(now, why)
+                self._collect_outcome(st, now, events)
+            st.seq += 1
+            self._robot_out(st, robot).append(RobotCommand(RobotOp.HALT, st.seq))
         for p in self.pending_jogs:  # the HALT drops the moves still waiting in the driver
             self._answer(CommandKind.JOG, p.cmd_seq, False, f"halted ({why}) before the robot driver answered", events)
         self.pending_jogs = []
@@ -267,18 +347,27 @@ class Controller:
         state = self.cell.current
         if state is CellState.FAULT:
             return
-        if _estop(inp):
-            self._fault(FaultReason.ESTOP, "emergency stop pressed", now, events, robot)
-            return
-        # the guard may stand open while only the operator moves the robot (idle: maintenance
-        # and jogging; calibration: the touches are jogged); sorting halts in the scan that sees it
-        if _guard_open(inp) and state is CellState.RUN:
-            self._fault(FaultReason.GUARD_OPEN, "the guard opened", now, events, robot)
-            return
+        for st in self._line_stations():
+            dev = inp.station(st.index)
+            if estop(dev):
+                self._fault(FaultReason.ESTOP, f"{self._who(st)}emergency stop pressed", now, events, robot)
+                return
+            # the guard may stand open while only the operator moves the robot (idle: maintenance
+            # and jogging; calibration: the touches are jogged); sorting halts in the scan that sees it
+            if guard_open(dev) and state is CellState.RUN:
+                self._fault(FaultReason.GUARD_OPEN, f"{self._who(st)}the guard opened", now, events, robot)
+                return
         if inp.watchdog_trips > self.watchdog_trips:
             self.watchdog_trips = inp.watchdog_trips
             self._fault(FaultReason.WATCHDOG, "a scan overran the watchdog limit", now, events, robot)
             return
+        if self.cfg.degraded and state is CellState.RUN:
+            self._station_faults(inp, now, events, robot)
+            if all(st.fault is not None for st in self.stations):
+                detail = "; ".join(f"{st.name}: {st.fault.detail}" for st in self.stations if st.fault is not None)
+                self._fault(self.stations[0].fault.reason, f"every robot has stopped ({detail})",  # type: ignore[union-attr]
+                            now, events, robot)
+                return
         if state is CellState.IDLE:
             return
         bad = self._unhealthy(inp)
@@ -287,7 +376,7 @@ class Controller:
             return
         down = self._vision_down(inp) if state is CellState.RUN else None
         if down is not None:
-            if self.cfg.vision.on_down == "fault" and not self.pick.busy:
+            if self.cfg.vision.on_down == "fault" and not self.busy:
                 self._fault(FaultReason.VISION_DOWN, down, now, events, robot)
             elif not self.pause_requested:
                 self.pause_requested = f"vision down: {down}"
@@ -309,37 +398,85 @@ class Controller:
         b = self.cfg.belt
         if not (self.belt.run and self.belt.forward == b.forward and self.belt.speed_pct == b.speed_pct):
             self.belt = ConveyorOut(True, b.forward, b.speed_pct)
-        if not self.pick.busy:
-            if self.pause_requested:
-                self.cell.fire("stop")
-                events.append(Event("cell.idle", (("reason", self.pause_requested),)))
-                if self.cfg.belt.on_stop == "stop":
-                    self.belt = ConveyorOut()
-                self.pause_requested = ""
-                return
-            job = self.planner.next_job(inp, now)
-            if job is not None:
-                self.pick.note_refusals(inp.robot.refused)
-                self.pick.start(job, now, self.seq)
-                events.append(Event("pick.start", (("target", job.target_id), ("category", job.category),
-                                                   ("tool", job.tool))))
-        if self.pick.busy:
-            robot.extend(self.pick.update(inp, now))
-            self.seq = max(self.seq, self.pick.seq)
-            self._collect_outcome(now, events)
+        if self.pause_requested and not self.busy:
+            self.cell.fire("stop")
+            events.append(Event("cell.idle", (("reason", self.pause_requested),)))
+            if self.cfg.belt.on_stop == "stop":
+                self.belt = ConveyorOut()
+            self.pause_requested = ""
+            return
+        for st in self.stations:
+            if st.fault is not None:
+                continue
+            view = st.view(inp)
+            pick = st.pick
+            if not pick.busy and not self.pause_requested:
+                job = st.planner.next_job(view, now)
+                if job is not None:
+                    pick.note_refusals(view.robot.refused)
+                    pick.start(job, now, st.seq)
+                    fields = (("target", job.target_id), ("category", job.category), ("tool", job.tool))
+                    events.append(Event("pick.start", fields + ((("robot", st.name),) if self.several else ())))
+            if pick.busy:
+                self._robot_out(st, robot).extend(pick.update(view, now))
+                st.seq = max(st.seq, pick.seq)
+                self._collect_outcome(st, now, events)
 
-    def _collect_outcome(self, now: int, events: list[Event]) -> None:
-        o = self.pick.outcome
+    def _collect_outcome(self, st: Station, now: int, events: list[Event]) -> None:
+        o = st.pick.outcome
         if o is None:
             return
-        self.pick.outcome = None
-        if o.result.value == "ok":
+        st.pick.outcome = None
+        ok = o.result.value == "ok"
+        if ok:
             self.picks_ok += 1
+            st.picks_ok += 1
         else:
             self.picks_failed += 1
+            st.picks_failed += 1
         self.last_outcomes = (self.last_outcomes + [o])[-10:]
-        self.planner.finished(o, now)
-        events.append(outcome_event(o))
+        st.planner.finished(o, now)
+        e = outcome_event(o)
+        events.append(Event(e.name, e.fields + (("robot", st.name),)) if self.several else e)
+
+    # -- one robot's fault (degraded running) ------------------------------------------------
+    def _station_faults(self, inp: InputImage, now: int, events: list[Event], robot: list[RobotCommand]) -> None:
+        """Stop each robot whose zone or devices have a problem; the others sort on."""
+        for st in self.stations:
+            if st.fault is not None:
+                continue
+            bad = station_problem(inp.station(st.index))
+            if bad is None:
+                continue
+            reason, detail = bad
+            if st.pick.busy:
+                st.pick.abort(now, f"{st.name} stopped: {reason.value}")
+                self._collect_outcome(st, now, events)
+            give_up = getattr(st.planner, "give_up", None)
+            if give_up is not None:
+                give_up(now, f"{st.name} stopped")
+            st.seq += 1
+            self._robot_out(st, robot).append(RobotCommand(RobotOp.HALT, st.seq))
+            st.fault = StationFault(reason, detail, now)
+            running = [o.name for o in self.stations if o.fault is None]
+            events.append(Event("robot.stopped", (("robot", st.name), ("reason", reason.value), ("detail", detail),
+                                                  ("running", tuple(running)))))
+
+    def _clear_station_faults(self, inp: InputImage, events: list[Event]) -> list[str]:
+        """``cell reset`` while the line runs degraded: the robots whose cause is gone sort again."""
+        back = []
+        for st in self.stations:
+            if st.fault is not None and station_problem(inp.station(st.index)) is None:
+                st.fault = None
+                back.append(st.name)
+                events.append(Event("robot.back", (("robot", st.name),)))
+        return back
+
+    def _robot_out(self, st: Station, robot: list[RobotCommand]) -> list[RobotCommand]:
+        """Where robot ``st``'s commands of this scan go: the first's into ``robot``."""
+        if st.index == 0:
+            return robot
+        return self._more_robot[st.index - 1]
 
     # -- calibration ---------------------------------------------------------------------------
     def _calibrate(self, arg: str, inp: InputImage, now: int, events: list[Event]) -> Verdict:
@@ -466,6 +603,8 @@ class Controller:
         else:
             gripper, valve = self.jog_gripper, self.jog_valve
         lamps = _LAMPS[state]
+        if self.several:
+            return self._outputs_line(robot, events, gripper, valve, lamps)
         last = self._last_out
         # most scans change nothing: the same image again (building one is a tenth of a scan)
         if not robot and not events and not last.robot and not last.events and last.valve_on == valve \
@@ -476,21 +615,32 @@ class Controller:
         return self._last_out
 
 
+    def _outputs_line(self, robot: tuple[RobotCommand, ...], events: tuple[Event, ...], gripper: GripperOut,
+                      valve: bool, lamps: Lamps) -> OutputImage:
+        """The output image of a line of robots: the first's in its own fields, the others' in
+        ``stations``."""
+        state = self.cell.current
+        more = []
+        for st, cmds in zip(self.stations[1:], self._more_robot):
+            if state is CellState.RUN and st.fault is None:
+                g, v = st.pick.gripper, st.pick.valve
+            elif state is CellState.RUN or state is CellState.FAULT:
+                g, v = st.open_gripper(), False
+            else:
+                g, v = st.open_gripper() if st.fault is not None else GripperOut(GripperMode.IDLE, st.max_opening_mm,
+                                                                                   0.0), False
+            more.append(StationOut(tuple(cmds), g, v))
+        if self.stations[0].fault is not None and state is CellState.RUN:
+            gripper, valve = self.stations[0].open_gripper(), False
+        self._last_out = OutputImage(robot=robot, gripper=gripper, valve_on=valve, conveyor=self.belt, lamps=lamps,
+                                     events=events, stations=tuple(more))
+        return self._last_out
+
+
 _LAMPS = {s: Lamps(green=s is CellState.RUN, amber=s not in (CellState.RUN, CellState.FAULT), red=s is CellState.FAULT)
           for s in CellState}
 
 
-def _estop(inp: InputImage) -> bool:
-    """The e-stop reads pressed on a safety device that answers.  Before its first answer (or
-    once it stops answering) the reading means nothing: the device's own health is the fault
-    (device_lost while running; a start is refused)."""
-    return inp.safety.estop and inp.safety.health is Health.OK
-
-
-def _guard_open(inp: InputImage) -> bool:
-    return not inp.safety.guard_closed and inp.safety.health is Health.OK
-
-
-def _command_latency_ms(cfg: Config) -> float:
-    rdev = cfg.device(RobotSpec)
-    return 12.5 if rdev is None else rdev.command_latency_ms
+def _command_latency_ms(cfg: Config, device: str | None = None) -> float:
+    rdev = cfg.devices.get(device) if device else cfg.device(RobotSpec)
+    return 12.5 if not isinstance(rdev, RobotSpec) else rdev.command_latency_ms

@@ -193,6 +193,19 @@ class PlanOffer:
     plan: Any = None
     notes: tuple[tuple[int, str, bool], ...] = ()
     place: Any = None
+    robot: int = 0  # the robot (index along the line) the plan is for
+
+
+@dataclass(frozen=True, slots=True)
+class StationIn:
+    """What one more robot along the line (the second, third, ...) reports: its robot, its
+    tool devices and the safety inputs of its zone.  The first robot's are the input image's
+    own ``robot``, ``gripper``, ``vacuum`` and ``safety``."""
+
+    robot: RobotIn = RobotIn()
+    gripper: GripperIn = GripperIn()
+    vacuum: VacuumIn = VacuumIn()
+    safety: SafetyIn = SafetyIn()
 
 
 @dataclass(frozen=True, slots=True)
@@ -210,6 +223,13 @@ class InputImage:
     commands: tuple[Command, ...] = ()  # new since the last scan
     watchdog_trips: int = 0  # cumulative stalls seen by the scan engine's watchdog
     plan: PlanOffer | None = None  # made since the last scan (planning out of the scan)
+    stations: tuple[StationIn, ...] = ()  # the second robot along the line and the ones after it
+
+    def station(self, k: int) -> StationIn:
+        """Robot ``k`` (0 = the first) and its devices, as one record."""
+        if k == 0:
+            return StationIn(self.robot, self.gripper, self.vacuum, self.safety)
+        return self.stations[k - 1]
 
 
 class RobotOp(enum.Enum):
@@ -280,6 +300,15 @@ class Event:
 
 
 @dataclass(frozen=True, slots=True)
+class StationOut:
+    """What step writes to one more robot along the line (the first's: the output image's own)."""
+
+    robot: tuple[RobotCommand, ...] = ()
+    gripper: GripperOut = GripperOut()
+    valve_on: bool = False
+
+
+@dataclass(frozen=True, slots=True)
 class OutputImage:
     robot: tuple[RobotCommand, ...] = ()  # new requests this scan, in order
     gripper: GripperOut = GripperOut()
@@ -287,6 +316,7 @@ class OutputImage:
     conveyor: ConveyorOut = ConveyorOut()
     lamps: Lamps = Lamps()
     events: tuple[Event, ...] = field(default=())
+    stations: tuple[StationOut, ...] = ()  # the second robot along the line and the ones after it
 
 
 SAFE_OUTPUT = OutputImage()

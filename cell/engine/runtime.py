@@ -102,7 +102,7 @@ class CellRuntime:
         # the planner's search in the slack after each scan, when the planner plans that way
         self.planning: SlackPlanner | None = None
         if getattr(controller.planner, "deferred", False):
-            self.planning = SlackPlanner(controller.propose, lambda: self.inputs.robot,
+            self.planning = SlackPlanner(controller.propose, lambda: self.inputs,
                                          lambda: self.engine.next_deadline_ns)
             self._slack_hooks.append(self.planning.hook)
         self._deadline: threading.Timer | None = None  # armed by a stop signal (timing.shutdown_ms)

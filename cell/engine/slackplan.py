@@ -26,7 +26,7 @@ class SlackPlanner:
     """``hook(left_ns)`` is the engine's slack callback; ``take()`` the next read's offer."""
 
     propose: Callable[[Any, int], PlanOffer | None]  # Controller.propose
-    robot: Callable[[], Any]  # the robot's state in the latest input image
+    robot: Callable[[], Any]  # the latest input image (the robots' states in it)
     deadline: Callable[[], int]  # the next scan's deadline
     reserve_ns: int = 300_000  # at least this much time must be left (more after costly searches)
     margin_ns: int = 100_000

@@ -12,10 +12,15 @@ Each :meth:`LockstepPlant.advance` moves all of them to the same instant: the wo
 and asks the robot for its pose at each sub-step, reads the gripper/valve commands the plant
 holds, and writes back what the tool really senses (object between the fingers, the vacuum).
 Without a controller the belt is started at the scenario speed and the robot stays home.
+
+Several robots (``robot_offsets``): robot k gets its own model and its own plant for its
+gripper/valve/vacuum peers (plant 0 also drives the belt and the encoder; the others' conveyors
+are never commanded), wired to the world's site k the way robot 0 is wired to site 0.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 
 from cell.kin.motion import move_time
 from cell.sim.grasp import ToolCommand, ToolPhysics, ToolSpec
@@ -58,19 +63,39 @@ class PlantToolCommand:
                            gripper_push_limit_mm=s.gripper_push_limit_mm, valve_on=s.valve_on)
 
 
+def _tool_feedback(plant: Plant) -> Callable[[ToolPhysics], None]:
+    """The world tool's truth written back into its plant's gripper and vacuum peers."""
+
+    def feedback(tool: ToolPhysics) -> None:
+        held = tool.held is not None and tool.held_by == "gripper"
+        plant.set_object_between_fingers(tool.grip_width if held else None)
+        plant.set_vacuum_override(tool.vacuum)
+
+    return feedback
+
+
 @dataclass
 class LockstepPlant:
     world: World
-    plant: Plant
-    robot: RobotModel
+    plant: Plant  # robot 0's tool peers, the belt drive and the encoder
+    robot: RobotModel  # robot 0
+    robots: list[RobotModel] = field(default_factory=list)  # index k = robot k; [0] is robot
+    plants: list[Plant] = field(default_factory=list)  # index k = robot k's peers; [0] is plant
+
+    def __post_init__(self) -> None:
+        self.robots = self.robots or [self.robot]
+        self.plants = self.plants or [self.plant]
 
     @classmethod
     def build(cls, scenario: Scenario, seed: int | None = None, render: bool = False,
               start_belt: bool = True, t0_ns: int = 0, spawn: bool = True,
-              robot: RobotModelParams | None = None) -> "LockstepPlant":
+              robot: RobotModelParams | None = None,
+              robot_offsets: tuple[float, ...] = (0.0,)) -> "LockstepPlant":
         """Wire robot, plant and world for ``scenario``; ``spawn=False`` gives an empty belt
         (calibration runs lay the board with ``world.place_board``); ``robot``: the robot
-        model's parameters (default: the reference robot, seeded like the world)."""
+        model's parameters (default: the reference robot, seeded like the world);
+        ``robot_offsets``: one robot per entry, mm downstream of robot 0 (see :class:`World`);
+        robot k >= 1 gets the same model parameters seeded ``seed * 1000 + k``."""
         seed = scenario.seed if seed is None else seed
         truth = scenario.truth
         nominal_max = PlantParams().max_belt_speed_mm_s
@@ -81,24 +106,28 @@ class LockstepPlant:
         if start_belt:  # the setpoint a controller would send for the scenario's nominal speed
             plant.write("conveyor", "setpoint", 100.0 * scenario.belt_speed_mm_s / nominal_max)
             plant.write("conveyor", "command", "run_forward")
-        model = RobotModel(RobotModelParams(seed=seed) if robot is None else robot, t0_ns=t0_ns)
+        params = RobotModelParams(seed=seed) if robot is None else robot
         spec = ToolSpec(finger_speed_mm_s=pp.gripper_speed_mm_s, max_opening_mm=pp.gripper_max_mm)
-        world = World(scenario, seed=seed, render=render, tool_spec=spec, t0_ns=t0_ns, belt=plant, spawn=spawn)
-        world.attach_tool(RobotPose(model), PlantToolCommand(plant))  # type: ignore[arg-type]
-
-        def feedback(tool: ToolPhysics) -> None:
-            held = tool.held is not None and tool.held_by == "gripper"
-            plant.set_object_between_fingers(tool.grip_width if held else None)
-            plant.set_vacuum_override(tool.vacuum)
-
-        world.sensor_sink = feedback
-        return cls(world, plant, model)
+        world = World(scenario, seed=seed, render=render, tool_spec=spec, t0_ns=t0_ns, belt=plant, spawn=spawn,
+                      robot_offsets=robot_offsets)
+        models: list[RobotModel] = []
+        plants: list[Plant] = []
+        for k, site in enumerate(world.sites):
+            p_k = plant if k == 0 else Plant(pp, t0_ns=t0_ns)  # k >= 1: tool peers only
+            m_k = RobotModel(params if k == 0 else replace(params, seed=params.seed * 1000 + k), t0_ns=t0_ns)
+            world.attach_tool(RobotPose(m_k), PlantToolCommand(p_k), robot=k)  # type: ignore[arg-type]
+            site.sensor_sink = _tool_feedback(p_k)
+            models.append(m_k)
+            plants.append(p_k)
+        return cls(world, plant, models[0], models, plants)
 
     def advance(self, t_ns: int) -> None:
-        """Move plant, world and robot to ``t_ns`` (the world advances the robot per sub-step)."""
-        self.plant.advance(t_ns)
+        """Move plants, world and robots to ``t_ns`` (the world advances the robots per sub-step)."""
+        for p in self.plants:
+            p.advance(t_ns)
         self.world.advance(t_ns)
-        self.robot.advance(t_ns)
+        for r in self.robots:
+            r.advance(t_ns)
 
     @property
     def t_ns(self) -> int:

@@ -371,10 +371,13 @@ class Plant:
             self._tool = LockstepTool(RMAxisPeer(self, load_profile(self.params.gripper_profile)))
         return self._tool
 
-    def actuate(self, conveyor: ConveyorOut, gripper: GripperOut, valve_on: bool) -> None:
+    def actuate(self, conveyor: ConveyorOut | None, gripper: GripperOut, valve_on: bool) -> None:
         """Apply the scan's outputs (lockstep) as the drivers would: the drive's registers at
-        once, the gripper and valve as the RM-Axis command sequences on the virtual clock."""
-        if conveyor.run:
+        once, the gripper and valve as the RM-Axis command sequences on the virtual clock.
+        ``conveyor`` None: a plant that only holds one more robot's tool devices."""
+        if conveyor is None:
+            pass
+        elif conveyor.run:
             self.write("conveyor", "setpoint", min(max(conveyor.speed_pct, 0.0), 100.0))
             self.write("conveyor", "command", "run_forward" if conveyor.forward else "run_reverse")
         else:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, replace
 from cell.config.devices import RobotSpec
 from cell.config.loader import Config
 from cell.core.image import (Detection, Health, InputImage, OutputImage, RobotCommand, RobotIn, RobotOp, SafetyIn,
-                             VisionIn, add_refusal)
+                             StationIn, VisionIn, add_refusal)
 from cell.core.robot_queue import CommandQueue
 from cell.kin.fromconfig import workspace_from
 from cell.kin.workspace import Workspace
@@ -137,39 +137,91 @@ class RobotLink:
         return self._sample
 
 
-def _robot_spec(cfg: Config) -> RobotSpec:
-    rdev = next((d for d in cfg.devices.values() if isinstance(d, RobotSpec)), None)
-    if rdev is None:
+def _robot_spec(cfg: Config, device: str | None = None) -> RobotSpec:
+    rdev = cfg.devices.get(device) if device else next((d for d in cfg.devices.values() if isinstance(d, RobotSpec)),
+                                                       None)
+    if not isinstance(rdev, RobotSpec):
         raise ValueError(f"{cfg.file}: no device of kind robot: the simulated plant needs one")
     return rdev
 
 
-def robot_poll_ns(cfg: Config) -> int:
-    """The configured robot driver's poll period."""
-    return int(1e9 / _robot_spec(cfg).poll_hz)
+def robot_poll_ns(cfg: Config, device: str | None = None) -> int:
+    """The configured robot driver's poll period (the first robot's, or ``device``'s)."""
+    return int(1e9 / _robot_spec(cfg, device).poll_hz)
 
 
-def robot_reply_ns(cfg: Config) -> int:
+def robot_reply_ns(cfg: Config, device: str | None = None) -> int:
     """The robot server's reply delay the configured driver expects."""
-    return int(_robot_spec(cfg).reply_delay_ms * MS)
+    return int(_robot_spec(cfg, device).reply_delay_ms * MS)
 
 
 class PlantImages:
-    """Images in and out of a lockstep plant at a given time (the plant is advanced by its owner)."""
+    """Images in and out of a lockstep plant at a given time (the plant is advanced by its owner).
+
+    A plant with several robots along the belt gives each its own link, tool devices and
+    zone safety (``InputImage.stations``, ``OutputImage.stations``).  :meth:`press_estop`
+    and :meth:`cut_robot` stand for what happens to one robot on a real line: its zone's
+    e-stop pressed, its robot's cable pulled (the driver's position goes stale)."""
 
     def __init__(self, sim: LockstepPlant, cfg: Config):
         self.sim = sim
-        self.link = RobotLink(sim.robot, workspace_from(cfg.robot), robot_poll_ns(cfg), robot_reply_ns(cfg))
+        robots = list(getattr(sim, "robots", None) or [sim.robot])
+        places = cfg.robots
+        if len(places) != len(robots):
+            raise ValueError(f"{cfg.file}: {len(places)} robots along the line, the simulated plant has {len(robots)}")
+        self.links = [RobotLink(model, workspace_from(place.robot), robot_poll_ns(cfg, place.devices.get("robot")),
+                                robot_reply_ns(cfg, place.devices.get("robot"))) for model, place in zip(robots, places)]
+        self.link = self.links[0]
+        self.plants = list(getattr(sim, "plants", None) or [sim.plant])
+        self.estop = [False] * len(robots)
+        self.cut = [False] * len(robots)
+        self._lost: list[RobotIn | None] = [None] * len(robots)
+
+    def press_estop(self, k: int, pressed: bool = True) -> None:
+        """Robot ``k``'s zone e-stop (the hard-wired chain stops that robot at once)."""
+        self.estop[k] = pressed
+        if pressed:
+            self.links[k].robot.halt()
+
+    def cut_robot(self, k: int, cut: bool = True) -> None:
+        """Robot ``k``'s connection lost: its driver's position stops updating."""
+        self.cut[k] = cut
+        if not cut:
+            self._lost[k] = None
+
+    def _robot(self, k: int, now: int) -> RobotIn:
+        if not self.cut[k]:
+            return self.links[k].read(now)
+        last = self._lost[k] or self.links[k].read(now)
+        self._lost[k] = last
+        return replace(last, age_ns=now - last.t_ns, health=Health.STALE, last_error="no reply from the robot server")
 
     def read(self, now: int, vision: VisionIn = VisionIn(), detections: tuple[Detection, ...] = ()) -> InputImage:
-        enc, conv, grip, vac = self.sim.plant.sense(now)
-        return InputImage(encoder=enc, conveyor=conv, gripper=grip, vacuum=vac, robot=self.link.read(now),
-                          safety=SafetyIn(False, True, now, Health.OK), vision=vision, detections=detections)
+        enc, conv, grip, vac = self.plants[0].sense(now)
+        more = []
+        for k in range(1, len(self.links)):
+            _, _, g, v = self.plants[k].sense(now)
+            more.append(StationIn(self._robot(k, now), g, v, SafetyIn(self.estop[k], True, now, Health.OK)))
+        return InputImage(encoder=enc, conveyor=conv, gripper=grip, vacuum=vac, robot=self._robot(0, now),
+                          safety=SafetyIn(self.estop[0], True, now, Health.OK), vision=vision, detections=detections,
+                          stations=tuple(more))
 
     def write(self, out: OutputImage, now: int) -> None:
-        self.sim.plant.actuate(out.conveyor, out.gripper, out.valve_on)
-        if out.robot:
+        self.plants[0].actuate(out.conveyor, out.gripper, out.valve_on)
+        if out.robot and not self.cut[0]:
             self.link.apply(out.robot, now)
+        for k, st in enumerate(out.stations, start=1):
+            self.plants[k].actuate(None, st.gripper, st.valve_on)
+            if st.robot and not self.cut[k]:
+                self.links[k].apply(st.robot, now)
+
+    @property
+    def refused(self) -> int:
+        return sum(link.refused for link in self.links)
+
+    @property
+    def errors(self) -> int:
+        return sum(link.errors for link in self.links)
 
 
 class RealTimePlant:

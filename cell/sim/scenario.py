@@ -199,6 +199,36 @@ def build_geometry(camera: CameraSpec, p: Perturbation, belt_width_mm: float = 6
                     belt_width_mm=belt_width_mm, bin_radius_mm=bin_radius_mm)
 
 
+# -- robots further down the belt ---------------------------------------------------------------
+# Robot k >= 1 stands k times this far from where its offset says (a fixed installation error, so
+# runs repeat): its own calibration, not robot 0's, must find it.
+EXTRA_ROBOT_POSITION_ERROR_MM = (1.5, -2.0, 0.8)
+EXTRA_ROBOT_YAW_ERROR_DEG = 0.2
+
+
+def robot_geometry(g: Geometry, k: int, offset_mm: float, installation_error: bool = True) -> Geometry:
+    """Robot ``k``'s geometry, given robot 0's ``g``: the robot stands ``offset_mm`` further
+    downstream along world x (the true belt motion), ``T_wr_k = T_wr_0 @ translation(-offset, 0,
+    0)``, and for k >= 1 (with ``installation_error``) off by k times the fixed error, applied
+    like ``Perturbation.robot_position_mm`` / ``robot_yaw_deg`` in :func:`build_geometry` (yaw
+    about its own structure's origin, position added in the robot frame).  Its bins keep their
+    coordinates in its own frame (``bins_r``): they moved downstream with it."""
+    if k == 0 and offset_mm == 0.0:
+        return g
+    R, t = g.T_wr[:3, :3], g.T_wr[:3, 3]
+    if installation_error and k > 0:
+        R = rot_z(EXTRA_ROBOT_YAW_ERROR_DEG * k) @ R
+        t = t + k * np.array(EXTRA_ROBOT_POSITION_ERROR_MM)
+    return replace(g, T_wr=homogeneous(R, t - R @ np.array([offset_mm, 0.0, 0.0])))
+
+
+def belt_for_robots(g: Geometry, offsets: tuple[float, ...]) -> Geometry:
+    """``g`` with the belt long enough for robots at ``offsets`` (mm downstream of robot 0): it
+    ends as far past the last robot's downstream line as it does past robot 0's."""
+    last = max(offsets, default=0.0)
+    return g if last <= 0.0 else replace(g, belt_end_x=g.belt_end_x + last)
+
+
 @dataclass(frozen=True)
 class Feed:
     kind: str = "rounds"  # rounds | continuous

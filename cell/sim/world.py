@@ -11,11 +11,16 @@ only: :meth:`encoder_count`, :meth:`tool_sensors`, rendered frames (:meth:`poll_
 
 Objects on the belt store a belt coordinate ``bx``; world x = ``bx + travel``, so moving the belt
 costs nothing per object.
+
+Robots: ``robot_offsets`` stands one robot per entry along the belt (mm downstream of robot 0),
+each a :class:`~cell.sim.site.RobotSite` in :attr:`World.sites` with its own tool, frame and bins.
+The single-robot names (``tool``, ``tool_pose``, ``attach_tool``, ``land``, ...) are robot 0's.
 """
 from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -23,7 +28,8 @@ import numpy as np
 
 from cell.sim.grasp import Attempt, ToolCommand, ToolPhysics, ToolPose, ToolSensors, ToolSpec
 from cell.sim.objects import WasteObject, sample_object
-from cell.sim.scenario import Geometry, Scenario, touch_noise
+from cell.sim.scenario import Geometry, Scenario, belt_for_robots, robot_geometry, touch_noise
+from cell.sim.site import RobotSite
 from cell.sim.truth import Truth
 
 NS = 1_000_000_000
@@ -75,12 +81,16 @@ class World:
 
     def __init__(self, scenario: Scenario, seed: int | None = None, render: bool = False,
                  tool_spec: ToolSpec | None = None, t0_ns: int = 0, belt: BeltDrive | None = None,
-                 spawn: bool = True):
+                 spawn: bool = True, robot_offsets: tuple[float, ...] = (0.0,)):
+        offsets = tuple(float(o) for o in robot_offsets)
+        if not offsets or offsets[0] != 0.0 or any(b <= a for a, b in zip(offsets, offsets[1:])):
+            raise ValueError(f"robot_offsets must start at 0 and increase, got {robot_offsets!r}")
         self.scenario = scenario
-        self.geometry: Geometry = scenario.truth
+        self.geometry: Geometry = belt_for_robots(scenario.truth, offsets)  # robot 0's frame
         self.seed = scenario.seed if seed is None else seed
         root = np.random.SeedSequence(self.seed)
         feed_ss, tool_ss, cam_ss, touch_ss = root.spawn(4)
+        extra_ss = root.spawn(len(offsets) - 1)  # robots k >= 1: later children, robot 0's unchanged
         self.rng_feed = np.random.default_rng(feed_ss)
         self.rng_tool = np.random.default_rng(tool_ss)
         self.rng_touch = np.random.default_rng(touch_ss)
@@ -94,22 +104,21 @@ class World:
         self._belt_mm0 = self._belt_mm or 0.0
         self.objects: list[WasteObject] = []  # on the belt or held
         self.truth = Truth()
-        self.tool = ToolPhysics(tool_spec or ToolSpec(), self.rng_tool, scenario.cup_leak,
-                                scenario.wrong_tool_success)
-        self.tool_cmd = ToolCommand()
-        self.tool_pose: ToolPose | None = None
-        self.sensor_sink = None  # called with the ToolPhysics after every tool step (plant feedback)
-        self._tcp: tuple[float, float, float, float] | None = None
+        spec = tool_spec or ToolSpec()
+        self.sites: list[RobotSite] = []
+        for k, off in enumerate(offsets):
+            if k == 0:
+                rng_tool, rng_touch = self.rng_tool, self.rng_touch
+            else:
+                rng_tool, rng_touch = (np.random.default_rng(ss) for ss in extra_ss[k - 1].spawn(2))
+            tool = ToolPhysics(spec, rng_tool, scenario.cup_leak, scenario.wrong_tool_success)
+            self.sites.append(RobotSite(self, k, off, robot_geometry(self.geometry, k, off), tool, rng_touch))
         self.board: Board | None = None
         self._spawn_enabled = spawn
         self._pending: deque[WasteObject] = deque()  # generated, not yet on the belt (bx order)
         self._next_oid = 1
         self._feed_bx = self.geometry.belt_start_x  # belt coordinate where the next batch begins
         self._round = 0
-        self._held_pose = (0.0, 0.0, 0.0, 0.0)  # held object's centre/yaw relative to the tool
-        R = self.geometry.T_wr[:3, :3]
-        self._yaw_r = math.degrees(math.atan2(R[1, 0], R[0, 0]))  # world x direction in robot
-        self._T_rw = self.geometry.T_rw
         self.camera = None
         if render:
             from cell.sim.camera import Camera
@@ -119,6 +128,52 @@ class World:
         if spawn:
             self._refill()
 
+    # -- robot 0 under its single-robot names -------------------------------------------------
+    @property
+    def tool(self) -> ToolPhysics:
+        return self.sites[0].tool
+
+    @property
+    def tool_pose(self) -> ToolPose | None:
+        return self.sites[0].tool_pose
+
+    @tool_pose.setter
+    def tool_pose(self, pose: ToolPose | None) -> None:
+        self.sites[0].tool_pose = pose
+
+    @property
+    def tool_cmd(self) -> ToolCommand:
+        return self.sites[0].tool_cmd
+
+    @tool_cmd.setter
+    def tool_cmd(self, cmd: ToolCommand) -> None:
+        self.sites[0].tool_cmd = cmd
+
+    @property
+    def sensor_sink(self) -> Callable[[ToolPhysics], None] | None:
+        """Called with the ToolPhysics after every tool step (plant feedback)."""
+        return self.sites[0].sensor_sink
+
+    @sensor_sink.setter
+    def sensor_sink(self, sink: Callable[[ToolPhysics], None] | None) -> None:
+        self.sites[0].sensor_sink = sink
+
+    @property
+    def _tcp(self) -> tuple[float, float, float, float] | None:
+        return self.sites[0]._tcp
+
+    @property
+    def _held_pose(self) -> tuple:
+        return self.sites[0]._held_pose
+
+    @property
+    def _yaw_r(self) -> float:
+        return self.sites[0]._yaw_r
+
+    @property
+    def _T_rw(self) -> np.ndarray:
+        return self.sites[0]._T_rw
+
     @property
     def belt_speed_mm_s(self) -> float:
         """True belt speed now (the plant's belt names it ``belt_speed_mm_s``)."""
@@ -127,12 +182,16 @@ class World:
 
     # -- time --------------------------------------------------------------------------------
     def advance(self, t_ns: int) -> None:
-        """Step the world to ``t_ns`` (sub-stepping finely while the tool is busy).
+        """Step the world to ``t_ns`` (sub-stepping finely while any tool is busy).
 
         The tool commands are read once per call: they change between scans, not inside one."""
-        cmd = self.tool_cmd.snapshot() if hasattr(self.tool_cmd, "snapshot") else self.tool_cmd
+        tools = [(s, s.command()) for s in self.sites if s.tool_pose is not None]
         while self.t_ns < t_ns:
-            busy = self.tool_pose is not None and (self.tool.active() or self._tool_near_objects())
+            busy = False
+            for s, _ in tools:
+                if s.busy():
+                    busy = True
+                    break
             limit = t_ns
             if busy:
                 limit = min(limit, self.t_ns + int(self.max_substep_s * NS))
@@ -146,11 +205,8 @@ class World:
             else:
                 self.travel += self.belt_speed_mm_s * dt
             self.t_ns = limit
-            if self.tool_pose is not None:
-                self._tcp = tuple(self.tool_pose.tcp(self.t_ns))
-                self.tool.step(self, self.t_ns, dt, self._tcp, cmd)
-                if self.sensor_sink is not None:
-                    self.sensor_sink(self.tool)
+            for s, cmd in tools:
+                s.step(limit, dt, cmd)
             self._belt_events()
             # exposures inside this step see the belt where it was then (the step schedule does
             # not depend on the camera, so rendering never changes the truth)
@@ -160,14 +216,6 @@ class World:
                 self.camera.expose(te, travel_prev + f * (self.travel - travel_prev))
         if self.camera is not None:
             self.camera.deliver(self.t_ns, self.frames)
-
-    def _tool_near_objects(self) -> bool:
-        """Fine steps only matter when the tool is low over the belt."""
-        tcp = self._tcp
-        if tcp is None:
-            return self.tool_pose is not None
-        z_w = self.to_world_tool((tcp[0], tcp[1], tcp[2], tcp[3]))[2]
-        return z_w < 150.0  # below this the fingers or the cup can touch the tallest objects
 
     def _belt_events(self) -> None:
         g = self.geometry
@@ -303,16 +351,15 @@ class World:
 
     # -- geometry ----------------------------------------------------------------------------
     def to_world_tool(self, p: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
-        """A robot-frame tool point (x, y, z, angle°) in the world frame (z = height above belt)."""
-        T = self._T_rw
-        x, y, z, a = p
-        return (T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3],
-                T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3],
-                T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3], a - self._yaw_r)
+        """A robot-0-frame tool point (x, y, z, angle°) in the world frame (z = height above belt)."""
+        return self.sites[0].to_world_tool(p)
 
     def object_xy(self, obj: WasteObject) -> tuple[float, float]:
-        if obj.state == "held" and self._tcp is not None:
-            return self._held_world(obj)[:2]
+        """World xy of an object: on the belt, or where the tool holding it carries it."""
+        if obj.state == "held":
+            for s in self.sites:
+                if s.holding is obj and s._tcp is not None:
+                    return s.held_world(obj)[:2]
         return obj.bx + self.travel, obj.y
 
     def object_at(self, x: float, y: float, search: float) -> tuple[WasteObject | None, float, float]:
@@ -354,43 +401,12 @@ class World:
         obj.yaw += float(rng.normal(0.0, 6.0))
 
     def attach(self, obj: WasteObject, tool_w: tuple[float, float, float, float], t_ns: int) -> None:
-        """``obj`` now moves with the tool; remember where it sits relative to the tool point."""
-        x, y, z, a = tool_w
-        dx, dy = obj.bx + self.travel - x, obj.y - y
-        c, s = math.cos(math.radians(a)), math.sin(math.radians(a))
-        self._held_pose = (c * dx + s * dy, -s * dx + c * dy, obj.yaw - a, self.tool.held_by)
-        obj.state = "held"
-        for o in self.objects:  # whatever lay on it falls onto the belt
-            if o.under == obj.oid:
-                o.under, o.base_z = -1, 0.0
-        if obj.under >= 0:
-            obj.under, obj.base_z = -1, 0.0
-        self.truth.event(t_ns, "picked", obj.oid, tool=self.tool.held_by)
-
-    def _held_world(self, obj: WasteObject) -> tuple[float, float, float]:
-        tp = self.tool.gripper_point(self._tcp) if self._held_pose[3] == "gripper" else self.tool.cup_point(self._tcp)
-        x, y, z, a = self.to_world_tool(tp)
-        lx, ly, dyaw, _ = self._held_pose
-        c, s = math.cos(math.radians(a)), math.sin(math.radians(a))
-        return x + c * lx - s * ly, y + s * lx + c * ly, a + dyaw
+        """``obj`` now moves with robot 0's tool (see :meth:`RobotSite.attach`)."""
+        self.sites[0].attach(obj, tool_w, t_ns)
 
     def land(self, obj: WasteObject, t_ns: int, why: str) -> None:
-        """A held object leaves the tool: into the bin below, back onto the belt, or the floor."""
-        x, y, yaw = self._held_world(obj)
-        obj.yaw = yaw
-        g = self.geometry
-        pr = g.to_robot(np.array([x, y, 0.0]))
-        for i, (bx, by, _bz) in enumerate(g.bins_r):
-            if math.hypot(pr[0] - bx, pr[1] - by) <= g.bin_radius_mm:
-                self._remove(obj)
-                self.truth.fate(obj, t_ns, "binned", bin=i, why=why)
-                return
-        if abs(y) <= g.belt_width_mm / 2 and g.belt_start_x <= x <= g.belt_end_x:
-            obj.state, obj.bx, obj.y, obj.base_z, obj.under = "belt", x - self.travel, y, 0.0, -1
-            self.truth.event(t_ns, "fell_on_belt", obj.oid, why=why)
-            return
-        self._remove(obj)
-        self.truth.fate(obj, t_ns, "dropped", why=why)
+        """Robot 0's held object leaves the tool (see :meth:`RobotSite.land`)."""
+        self.sites[0].land(obj, t_ns, why)
 
     def destroy(self, obj: WasteObject, t_ns: int, fate: str) -> None:
         self._remove(obj)
@@ -404,14 +420,15 @@ class World:
         self.objects.remove(obj)
 
     # -- the controller-visible side (sensor-like) ---------------------------------------------------
-    def attach_tool(self, pose: ToolPose, cmd: ToolCommand | None = None) -> None:
-        """Connect the robot model (true flange pose) and the tool peers' command state."""
-        self.tool_pose = pose
+    def attach_tool(self, pose: ToolPose, cmd: ToolCommand | None = None, robot: int = 0) -> None:
+        """Connect robot ``robot``'s model (true flange pose) and its tool peers' command state."""
+        site = self.sites[robot]
+        site.tool_pose = pose
         if cmd is not None:
-            self.tool_cmd = cmd
+            site.tool_cmd = cmd
 
-    def tool_sensors(self) -> ToolSensors:
-        return self.tool.sensors()
+    def tool_sensors(self, robot: int = 0) -> ToolSensors:
+        return self.sites[robot].tool.sensors()
 
     def encoder_count(self) -> float:
         """True belt travel in encoder counts (unwrapped; the encoder peer wraps it)."""
@@ -423,14 +440,17 @@ class World:
         self.frames.clear()
         return out
 
-    def jog_target(self, marker: int, level: str | tuple[float, float] | None = None) -> tuple[float, float, float]:
-        """Where a human jogging the tool onto board marker 1..4 actually leaves it (robot frame):
-        the true marker position plus alignment noise (paper Table II).  Simulator side only."""
+    def jog_target(self, marker: int, level: str | tuple[float, float] | None = None,
+                   robot: int = 0) -> tuple[float, float, float]:
+        """Where a human jogging robot ``robot``'s tool onto board marker 1..4 actually leaves it
+        (that robot's frame): the true marker position plus alignment noise (paper Table II).
+        Simulator side only."""
         if self.board is None:
             raise RuntimeError("no board on the belt")
+        site = self.sites[robot]
         p = self.board.to_world(np.array([Board.MARKERS[marker - 1]]), self.travel)[0]
-        pr = self.geometry.to_robot(np.array([p[0], p[1], 0.0]))
-        return tuple(pr + touch_noise(self.rng_touch, level or self.scenario.touch_noise))
+        pr = site.geometry.to_robot(np.array([p[0], p[1], 0.0]))
+        return tuple(pr + touch_noise(site.rng_touch, level or self.scenario.touch_noise))
 
     def marker_world(self, marker: int) -> tuple[float, float]:
         """True world (belt-plane) position of board marker 1..4 now (simulated operator side)."""
@@ -439,14 +459,15 @@ class World:
         p = self.board.to_world(np.array([Board.MARKERS[marker - 1]]), self.travel)[0]
         return float(p[0]), float(p[1])
 
-    def travel_to_line(self, marker: int = 1, line: str = "upstream") -> float:
+    def travel_to_line(self, marker: int = 1, line: str = "upstream", robot: int = 0) -> float:
         """Belt travel (mm) until board marker ``marker`` reaches the upstream/downstream line
-        marked on the cell structure (simulated operator side; negative = already past it)."""
+        marked on robot ``robot``'s cell structure (simulated operator side; negative = already
+        past it).  Robot k's structure, lines included, stands its offset further along the belt."""
         from cell.sim.scenario import DOWNSTREAM_LINE_X_S, UPSTREAM_LINE_X_S
         L = UPSTREAM_LINE_X_S if line == "upstream" else DOWNSTREAM_LINE_X_S
         x, y = self.marker_world(marker)
         d = math.radians(self.scenario.perturbation.belt_direction_deg)
-        return (L + math.sin(d) * y) / math.cos(d) - x
+        return (L + math.sin(d) * y) / math.cos(d) + self.sites[robot].offset_mm - x
 
     def visible_objects(self) -> list[WasteObject]:
         return [o for o in self.objects if o.state == "belt"]

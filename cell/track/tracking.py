@@ -32,7 +32,10 @@ class Tracking:
         move_time: MoveTimeModel | None = None,
         *,
         in_workspace: Callable[..., bool],
+        policy_params: TrackParams | None = None,
     ) -> None:
+        """``params`` are the line's (the table keeps targets to its downstream end);
+        ``policy_params`` the first robot's own window, when the line has more robots."""
         self.frame = frame
         self.params = params
         self.book = dict(recipes) if isinstance(recipes, Mapping) else recipe_book(recipes)
@@ -41,7 +44,7 @@ class Tracking:
                                 params.stale_ns)
         self.table = TargetTable(params, self.map)
         self.policy: InterceptPolicy | BaselinePolicy = make_policy(
-            policy, params, self.book, self.map, tools=tools, move_time=move_time,
+            policy, policy_params or params, self.book, self.map, tools=tools, move_time=move_time,
             in_workspace=in_workspace)
 
     def step(self, now_ns: int, encoder: Any, detections: Iterable[Detection] = ()) -> None:

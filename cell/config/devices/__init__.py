@@ -30,8 +30,16 @@ KINDS = tuple(LOADERS)
 REQUIRED_KINDS = ("encoder", "conveyor", "gripper", "vacuum", "robot")
 
 
+# the kinds each robot along a line has of its own (see cell.config.robots)
+PER_ROBOT_KINDS = ("robot", "gripper", "vacuum", "safety")
+
+
 def load(top: Section, buses: Collection[str]) -> dict[str, DeviceSpec]:
-    """Every device under ``devices``, by name; ``buses`` are the names a device may be on."""
+    """Every device under ``devices``, by name; ``buses`` are the names a device may be on.
+
+    One device of each kind, except with a ``robots:`` section: then each robot has its own
+    robot, gripper, vacuum and safety devices (the robots section says whose is whose)."""
+    several = top.has("robots")
     specs: dict[str, DeviceSpec] = {}
     sections: dict[str, Section] = {}
     first: dict[str, str] = {}  # kind -> name of its device
@@ -43,7 +51,7 @@ def load(top: Section, buses: Collection[str]) -> dict[str, DeviceSpec]:
             s.ignore_rest()
             kinds_ok = False
             continue
-        if kind in first:
+        if kind in first and not (several and kind in PER_ROBOT_KINDS):
             s.error("kind", f"a second device of kind {kind!r}: the cell has one (devices.{first[kind]})")
         first.setdefault(kind, name)
         specs[name] = LOADERS[kind](name, s, buses)
@@ -64,5 +72,5 @@ def with_belt(devices: Mapping[str, DeviceSpec], belt: Belt) -> dict[str, Device
             for name, spec in devices.items()}
 
 
-__all__ = ["BUS_TURN_S", "KINDS", "REQUIRED_KINDS", "CameraSpec", "ConveyorSpec", "DeviceSpec", "EncoderSpec",
+__all__ = ["BUS_TURN_S", "KINDS", "PER_ROBOT_KINDS", "REQUIRED_KINDS", "CameraSpec", "ConveyorSpec", "DeviceSpec", "EncoderSpec",
            "GripperSpec", "ModbusDeviceSpec", "RobotSpec", "SafetySpec", "VacuumSpec", "load", "with_belt"]

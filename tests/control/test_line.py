@@ -1,0 +1,119 @@
+"""Several robots along one belt in one step: each its own pick machine, its own fault."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import pytest
+
+from cell.config.robots import replicate
+from cell.control.controller import Controller
+from cell.core.image import CommandKind as K
+from cell.core.image import Health, InputImage, RobotOp, SafetyIn, StationIn
+from cell.fsm.cell_machine import CellState
+
+from .conftest import FakePlanner, cmd, healthy, names
+from .test_pick_machine import job
+
+
+@dataclass
+class FakeLinePlanner(FakePlanner):
+    """The first robot's jobs here, the others' from ``more``; ``give_up`` calls recorded."""
+
+    more: list[FakePlanner] = field(default_factory=list)
+    gave_up: list[int] = field(default_factory=list)
+
+    def robot(self, k: int) -> FakePlanner:
+        return self.more[k - 1]
+
+
+@dataclass
+class GivingUp(FakePlanner):
+    given_up: list[str] = field(default_factory=list)
+
+    def give_up(self, now_ns: int, why: str) -> None:
+        self.given_up.append(why)
+
+
+def line(cfg, degraded: bool = True, n: int = 2):  # noqa: ANN001
+    lcfg = replicate(cfg, n, degraded=degraded)
+    planner = FakeLinePlanner(more=[GivingUp() for _ in range(n - 1)])
+    return Controller(lcfg, planner, calibrated=True), planner
+
+
+def line_inputs(t: int, n: int = 2, estop: tuple[bool, ...] = (), **kw: object) -> InputImage:
+    base = healthy(t)
+    stations = tuple(StationIn(base.robot, base.gripper, base.vacuum,
+                               SafetyIn(bool(estop[k]) if k < len(estop) else False, True, t, Health.OK))
+                     for k in range(1, n))
+    first = SafetyIn(bool(estop[0]) if estop else False, True, t, Health.OK)
+    return replace(base, safety=first, stations=stations, **kw)
+
+
+def test_each_robot_gets_its_own_job_and_its_commands_go_to_it(cfg) -> None:
+    ctl, planner = line(cfg)
+    planner.jobs = [job(target_id=1)]
+    planner.more[0].jobs = [job(target_id=2)]
+    out = ctl.step(line_inputs(0, commands=(cmd(K.START),)), 0)  # started, and each robot took its job
+    assert ctl.cell.current is CellState.RUN
+    starts = [e.as_dict() for e in out.events if e.name == "pick.start"]
+    assert [(s["target"], s["robot"]) for s in starts] == [(1, "r1"), (2, "r2")]
+    assert ctl.stations[0].pick.busy and ctl.stations[1].pick.busy
+    assert out.robot and out.stations and out.stations[0].robot  # each robot's moves in its own place
+    assert all(c.seq >= 1 for c in out.stations[0].robot)
+
+
+def test_a_robot_whose_zone_estop_is_pressed_stops_alone_when_the_line_may_run_degraded(cfg) -> None:
+    ctl, planner = line(cfg)
+    planner.more[0].jobs = [job(target_id=2)]
+    ctl.step(line_inputs(0, commands=(cmd(K.START),)), 0)
+    ctl.step(line_inputs(2_000_000), 2_000_000)
+    assert ctl.stations[1].pick.busy
+    out = ctl.step(line_inputs(4_000_000, estop=(False, True)), 4_000_000)
+    assert ctl.cell.current is CellState.RUN  # the line sorts on
+    stopped = [e.as_dict() for e in out.events if e.name == "robot.stopped"]
+    assert stopped and stopped[0]["robot"] == "r2" and stopped[0]["reason"] == "estop"
+    assert stopped[0]["running"] == ("r1",)
+    assert [c.op for c in out.stations[0].robot] == [RobotOp.HALT] and not any(c.op is RobotOp.HALT for c in out.robot)
+    assert not ctl.stations[1].pick.busy and planner.more[0].outcomes  # its pick ended, with an outcome
+    assert planner.more[0].given_up  # and its target went back to the others
+    # the first robot still takes work; the stopped one takes none
+    planner.jobs = [job(target_id=3)]
+    planner.more[0].jobs = [job(target_id=4)]
+    out = ctl.step(line_inputs(6_000_000, estop=(False, True)), 6_000_000)
+    assert [e.as_dict()["robot"] for e in out.events if e.name == "pick.start"] == ["r1"]
+    # a reset while the e-stop is still pressed is refused and says why
+    out = ctl.step(line_inputs(8_000_000, estop=(False, True), commands=(cmd(K.RESET),)), 8_000_000)
+    assert "reset.refused" in names(out) and ctl.stations[1].fault is not None
+    out = ctl.step(line_inputs(10_000_000, commands=(cmd(K.RESET),)), 10_000_000)
+    assert "robot.back" in names(out) and ctl.stations[1].fault is None
+    assert ctl.cell.current is CellState.RUN
+
+
+def test_without_degraded_running_one_robots_estop_stops_the_line(cfg) -> None:
+    ctl, _ = line(cfg, degraded=False)
+    ctl.step(line_inputs(0, commands=(cmd(K.START),)), 0)
+    out = ctl.step(line_inputs(2_000_000, estop=(False, True)), 2_000_000)
+    assert ctl.cell.current is CellState.FAULT
+    f = [e.as_dict() for e in out.events if e.name == "fault.enter"][0]
+    assert f["reason"] == "estop" and f["detail"].startswith("r2:")
+    # every robot is halted
+    assert any(c.op is RobotOp.HALT for c in out.robot) and any(c.op is RobotOp.HALT for c in out.stations[0].robot)
+
+
+def test_a_robot_that_goes_stale_stops_alone_and_the_line_faults_when_every_robot_has(cfg) -> None:
+    ctl, _ = line(cfg)
+    ctl.step(line_inputs(0, commands=(cmd(K.START),)), 0)
+    inp = line_inputs(2_000_000)
+    lost = replace(inp.robot, health=Health.STALE)
+    out = ctl.step(replace(inp, robot=lost), 2_000_000)
+    assert ctl.cell.current is CellState.RUN and ctl.stations[0].fault is not None
+    assert [e.as_dict()["reason"] for e in out.events if e.name == "robot.stopped"] == ["device_lost"]
+    st = replace(inp.stations[0], robot=replace(inp.stations[0].robot, health=Health.OFFLINE))
+    out = ctl.step(replace(inp, robot=lost, stations=(st,)), 4_000_000)
+    assert ctl.cell.current is CellState.FAULT
+    assert "every robot has stopped" in [e.as_dict() for e in out.events if e.name == "fault.enter"][0]["detail"]
+
+
+def test_a_line_needs_a_planner_for_every_robot(cfg) -> None:
+    with pytest.raises(ValueError, match="2 robots along the line"):
+        Controller(replicate(cfg, 2), FakePlanner(), calibrated=True)
