@@ -7,6 +7,7 @@ lateness shows what the co-located simulator takes from it."""
 from __future__ import annotations
 
 import argparse
+import sys
 import json
 import multiprocessing as mp
 import os
@@ -124,7 +125,7 @@ def run_scan_bench(cfg: Config, period_ms: float, seconds: float, load: bool, rt
         time.sleep(0.5)
     # the planner's search in the slack after each scan, as the live cell does it; the
     # simulator's work (the drivers' stand-in) after it
-    planning = None if empty else SlackPlanner(ctl.propose, lambda: last_in[0].robot,
+    planning = None if empty else SlackPlanner(ctl.propose, lambda: last_in[0],
                                                lambda: engine.next_deadline_ns)
 
     def slack(left: int) -> None:
@@ -245,6 +246,14 @@ def _print(d: dict[str, object], title: str) -> None:
 
 def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
+    if args.robots is not None:
+        from cell.config.robots import replicate
+
+        try:
+            cfg = replicate(cfg, args.robots)
+        except ValueError as exc:
+            print(f"cell bench scan: {exc}", file=sys.stderr)
+            return 2
     cpus = tuple(args.cpu) if args.cpu else None
     if args.page:
         got = run_with_page(cfg, args.period_ms, args.seconds, args.load, args.rt, cpus, args.targets, args.why)
@@ -289,6 +298,8 @@ def register_bench(bench: argparse._SubParsersAction) -> None:
     p.add_argument("--rt", type=rt_priority_arg, default=0, help="SCHED_FIFO priority for the scan (0 = off)")
     p.add_argument("--cpu", type=int, action="append", help="pin the scan to this CPU (repeatable)")
     p.add_argument("--targets", type=int, default=50)
+    p.add_argument("--robots", type=int, default=None, metavar="N",
+                   help="N robots along the belt (copies of the configured one, 1200 mm apart), one scan")
     p.add_argument("--empty", action="store_true",
                    help="only a step of fixed work (40 µs of Python): the host's own lateness, scan time and overruns")
     p.add_argument("--no-floor", action="store_true",

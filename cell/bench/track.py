@@ -163,6 +163,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _along(mm: float) -> Any:
+    import numpy as np
+
+    T = np.eye(4)
+    T[0, 3] = mm
+    return T
+
+
 class FeedPlanner:
     """The real :class:`~cell.track.planner.TrackingPlanner` kept at about ``n_targets``
     targets by a synthetic camera feed — for ``cell bench scan`` (its ``feed(now)`` hook puts
@@ -180,9 +188,12 @@ class FeedPlanner:
 
         frame = replace(nominal_frame(), Ke=1.0 / cfg.belt.counts_per_mm,
                         L1=cfg.lines.upstream_mm, L2=cfg.lines.downstream_mm)
-        self.inner = TrackingPlanner(cfg, frame, max_targets=max(64, 2 * n_targets), deferred=True)
+        # a robot further down the line: the same frame moved along the belt (F_B x)
+        frames = [replace(frame, T_BR=frame.T_BR @ _along(-p.offset_mm), L1=frame.L1 + p.offset_mm)
+                  for p in cfg.robots]
+        self.inner = TrackingPlanner(cfg, frames, max_targets=max(64, 2 * n_targets), deferred=True)
         self.n = n_targets
-        self.spacing = (frame.L1 + frame.L2) / n_targets
+        self.spacing = (frame.L1 + frame.L2 + cfg.robots[-1].offset_mm) / n_targets
         self.labels = sorted({lab for r in cfg.recipes if r.enabled for lab in r.labels}) \
             or ["plastic_bottle"]
         self._k = 0
@@ -195,6 +206,7 @@ class FeedPlanner:
         self.finished = self.inner.finished
         self.set_recipes = self.inner.set_recipes
         self.target_count = self.inner.target_count
+        self.robot = self.inner.robot
 
     def _det(self, bx: float, t_e: int) -> Detection:
         k = self._k

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,9 +41,31 @@ class Tolerances:
 
 
 def problems(cf: CalibFile, cfg: Config, tol: Tolerances = Tolerances()) -> list[str]:
-    """Every implausibility of ``cf`` for the cell ``cfg`` (empty when it is fit to use)."""
-    r = cf.result
-    src = f"{cf.path or '(calibration)'}: result"
+    """Every implausibility of ``cf`` for the cell ``cfg`` (empty when it is fit to use): each
+    robot's result, and one result for each robot along the line."""
+    where = cf.path or "(calibration)"
+    places = cfg.robots
+    results = cf.results()
+    out: list[str] = []
+    if len(results) != len(places):
+        out.append(f"{where}: robots: the file calibrates {len(results)} robot(s), {cfg.file} lists {len(places)} "
+                   f"({', '.join(p.name for p in places)}): every robot touches the board at its own lines — "
+                   "calibrate again with all of them")
+    names = [p.name for p in places]
+    for k, (r, place) in enumerate(zip(results, places)):
+        if k and cf.others[k - 1][0] != names[k]:
+            out.append(f"{where}: robots[{k - 1}].name: {cf.others[k - 1][0]!r} is not {cfg.file}'s robot {k + 1} "
+                       f"({names[k]!r}): the results must be in the order of robots.line — calibrate again")
+        out += _result_problems(r, f"{where}: result" if k == 0 else f"{where}: robots[{k - 1}].result",
+                                cfg, place.robot, tol)
+    if cf.camera is None and cfg.device(CameraSpec) is not None:
+        out.append(f"{cf.path or '(calibration)'}: camera: missing, and the cell sees its targets through a camera "
+                   "— run `cell calibrate camera --images DIR --out CAMERA.yaml`, then solve again with "
+                   "`--camera CAMERA.yaml --write`")
+    return out
+
+
+def _result_problems(r: Any, src: str, cfg: Config, robot: Any, tol: Tolerances) -> list[str]:
     out: list[str] = []
     nominal = 1.0 / cfg.belt.counts_per_mm
     nom_txt = f"the nominal {nominal:.5g} mm/count (1 / belt.counts_per_mm {cfg.belt.counts_per_mm:g} in {cfg.file})"
@@ -69,20 +92,16 @@ def problems(cf: CalibFile, cfg: Config, tol: Tolerances = Tolerances()) -> list
     if tilt > tol.tilt_deg:
         out.append(f"{src}: T_UR: the board plane is tilted {tilt:.1f}° against the robot's xy plane (limit "
                    f"{tol.tilt_deg:g}°): the belt of a working cell is level with its robot — recalibrate")
-    out += _reach(src, r.T_UR[:3, 3], cfg, tol)
-    if cf.camera is None and cfg.device(CameraSpec) is not None:
-        out.append(f"{cf.path or '(calibration)'}: camera: missing, and the cell sees its targets through a camera "
-                   "— run `cell calibrate camera --images DIR --out CAMERA.yaml`, then solve again with "
-                   "`--camera CAMERA.yaml --write`")
+    out += _reach(src, r.T_UR[:3, 3], cfg, robot, tol)
     return out
 
 
-def _reach(src: str, p: np.ndarray, cfg: Config, tol: Tolerances) -> list[str]:
+def _reach(src: str, p: np.ndarray, cfg: Config, robot: Any, tol: Tolerances) -> list[str]:
     """The robot touched the board at the upstream line: its origin lies in the robot's envelope."""
-    ws, m = cfg.robot.workspace, tol.reach_margin_mm
+    ws, m = robot.workspace, tol.reach_margin_mm
     x, y, z = (float(v) for v in p)
     radius = math.hypot(x, y)
-    low = min(cfg.robot.belt_z_mm, ws.z_min_mm)
+    low = min(robot.belt_z_mm, ws.z_min_mm)
     if radius <= ws.radius_mm + m and low - m <= z <= ws.z_max_mm + m:
         return []
     return [f"{src}: T_UR: the board at the upstream line is at ({x:.0f}, {y:.0f}, {z:.0f}) mm, outside this "

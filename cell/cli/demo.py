@@ -22,11 +22,18 @@ from cell.config.loader import Config, load_config
 from cell.config.timing import period_ms_arg, rt_priority_arg
 
 
-def _spawn_sim(scenario: str, seed: int | None, truth: Path, log: Path) -> tuple[subprocess.Popen, dict[str, Any]]:
+def _spawn_sim(scenario: str, seed: int | None, truth: Path, log: Path,
+               offsets: tuple[float, ...] = (0.0,)) -> tuple[subprocess.Popen, dict[str, Any]]:
     from cell.sim.live import live_addresses_from_json
 
     args = [sys.executable, "-m", "cell.cli.sim_live", "run", "--json", "--scenario", scenario,
             "--robot-port", "0", "--modbus-port", "0", "--frame-port", "0", "--truth", str(truth), "--no-rtu"]
+    if len(offsets) > 1:
+        spacing = {round(b - a, 6) for a, b in zip(offsets, offsets[1:])}
+        if len(spacing) != 1:
+            raise ValueError("the live simulator stands its robots evenly along the belt; "
+                             f"robots.line has offsets {list(offsets)}")
+        args += ["--robots", str(len(offsets)), "--spacing-mm", str(spacing.pop())]
     if seed is not None:
         args += ["--seed", str(seed)]
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -46,10 +53,12 @@ def _calibration(cfg: Config, scenario: Any, recalibrate: bool, log: Any) -> Non
 
     from cell.bench.simcalib import chain_error, run_sim_calibration, scenario_digest
 
+    offsets = tuple(p.offset_mm for p in cfg.robots)
     if not recalibrate:
         try:
-            old = load_for_cell(cfg.paths.calibration, cfg)
-            if old.inputs.get("scenario_digest") == scenario_digest(scenario):
+            old = load_for_cell(cfg.paths.calibration, cfg)  # one result for each robot, or it fails
+            if old.inputs.get("scenario_digest") == scenario_digest(scenario) \
+                    and old.inputs.get("robot_offsets_mm", [0.0]) == list(offsets):
                 return
             log.info("calibration.stale", path=str(cfg.paths.calibration),
                      why=f"made on {old.inputs.get('source', 'another cell')!r}, not on this scenario file")
@@ -57,11 +66,13 @@ def _calibration(cfg: Config, scenario: Any, recalibrate: bool, log: Any) -> Non
             pass
 
     log.info("calibration.start", how="three HECE-IC steps in the simulator", scenario=scenario.name)
-    cal = run_sim_calibration(scenario, 101)
+    cal = run_sim_calibration(scenario, 101, robot_offsets=offsets, names=tuple(p.name for p in cfg.robots))
+    cal.calib.inputs["robot_offsets_mm"] = list(offsets)
     write_calibration(cfg.paths.calibration, cal.calib)
-    err = chain_error(cal.calib, scenario)
-    log.info("calibration.written", path=str(cfg.paths.calibration), chain_mean_mm=round(err["mean_mm"], 3),
-             chain_max_mm=round(err["max_mm"], 3))
+    for k, off in enumerate(offsets):
+        err = chain_error(cal.calib, scenario, robot=k, offset_mm=off)
+        log.info("calibration.written", path=str(cfg.paths.calibration), robot=cfg.robots[k].name,
+                 chain_mean_mm=round(err["mean_mm"], 3), chain_max_mm=round(err["max_mm"], 3))
 
 
 def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None = None,
@@ -81,13 +92,14 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
     cfg = sim_config(cfg, sc, None)
     _calibration(cfg, sc, recalibrate, log)
     truth_path = var / "demo-truth.jsonl"
-    proc, addr = _spawn_sim(scenario_name, seed, truth_path, var / "demo-sim.log")
+    proc, addr = _spawn_sim(scenario_name, seed, truth_path, var / "demo-sim.log",
+                            tuple(p.offset_mm for p in cfg.robots))
     try:
         host, rport = addr["robot"]
         _, mport = addr["modbus"]
         _, fport = addr["frames"]
         cfg = replace(cfg, sim=replace(cfg.sim, host=host, robot_port=rport, modbus_port=mport, frame_port=fport))
-        rt = build_live(cfg, argparse.Namespace(), None)
+        rt = build_live(cfg, argparse.Namespace(more_robots=addr["more_robots"]), None)
         rt.neighbours.append(proc.pid)  # the plant's stand-in shares the vision worker's CPUs
         writer = _stats_writer(cfg, rt)
         # wait for the devices and the vision worker before starting (READY, as the service does)
@@ -145,7 +157,21 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
             "self_reported": {"ok": status["picks_ok"], "picks": own,
                               "success_rate": status["picks_ok"] / own if own else math.nan},
             "state": status["state"], "fault": status["fault"], "scan": stats.as_dict(),
+            "robots": _robots_truth(status["robots"], truth_mod.read(truth_path), bin_for_label, seconds),
             "host_floor": floor, "truth_log": str(truth_path), "why": why_report}
+
+
+def _robots_truth(robots: list[dict[str, Any]], records: list[dict[str, Any]], bin_for_label: dict[str, int],
+                  seconds: float) -> list[dict[str, Any]]:
+    """Each robot's own count beside what the truth says it binned into the right bin."""
+    labels = {r["oid"]: r["label"] for r in records if r["kind"] == "spawn"}
+    out = []
+    for k, r in enumerate(robots):
+        right = sum(1 for f in records if f["kind"] == "fate" and f["fate"] == "binned" and f.get("robot", 0) == k
+                    and bin_for_label.get(labels.get(f["oid"], "")) == f.get("bin"))
+        out.append({"name": r["name"], "picks_ok": r["picks_ok"], "picks_failed": r["picks_failed"],
+                    "fault": r["fault"], "successful": right, "picks_per_hour": right * 3600.0 / seconds})
+    return out
 
 
 def _host_floor(cfg: Config, seconds: float = 5.0, neighbours: tuple[int, ...] = ()) -> dict[str, Any]:
@@ -165,6 +191,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     setup_logging(args.log_level)
     cfg = load_config(args.config)
+    if args.robots is not None:
+        from cell.config.robots import replicate
+
+        try:
+            cfg = replicate(cfg, args.robots, args.spacing_mm)
+        except ValueError as exc:
+            print(f"cell demo: {exc}", file=sys.stderr)
+            return 2
     if args.rt is not None or args.period_ms is not None:
         from cell.config.timing import with_overrides
 
@@ -190,6 +224,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
         for line in why_lines(d["why"]):
             print(f"  {line}")
+    if len(d["robots"]) > 1:
+        for r in d["robots"]:
+            state = "sorting" if r["fault"] is None else f"stopped ({r['fault']['reason']}: {r['fault']['detail']})"
+            print(f"  {r['name']}: truth {r['successful']} sorted ({r['picks_per_hour']:.0f}/h); its own count "
+                  f"{r['picks_ok']} ok, {r['picks_failed']} failed; {state}")
     print(f"  final state {d['state']}")
     return 0
 
@@ -209,6 +248,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="put each late scan down to its cause (step, cpu, gil, host) and show who used the CPU")
     p.add_argument("--web", action="store_true",
                    help="serve the operator's page (web: in cell.yaml) and the control API while it runs")
+    p.add_argument("--robots", type=int, default=None, metavar="N",
+                   help="N robots along the belt (copies of the configured one, --spacing-mm apart; "
+                        "or a robots: section in the configuration)")
+    p.add_argument("--spacing-mm", type=float, default=1200.0, help="distance between neighbouring robots (mm)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--log-level", default="warning")
     p.set_defaults(func=cmd_demo)

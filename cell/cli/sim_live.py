@@ -46,6 +46,9 @@ def _run_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper-clean", help="scenario name or .yaml file")
     p.add_argument("--seed", type=int, default=None, help="scenario seed (default: the scenario's)")
     p.add_argument("--frame-port", type=int, default=DEFAULT_FRAME_PORT, help="frame server TCP port (0 = any free)")
+    p.add_argument("--robots", type=int, default=1, choices=range(1, 9), metavar="N",
+                   help="N robots along the belt, each with its robot server (the next ports) and tool peers")
+    p.add_argument("--spacing-mm", type=float, default=1200.0, help="distance between neighbouring robots (mm)")
     p.add_argument("--frame-socket", default="", help="serve frames on this Unix socket instead of TCP")
     p.add_argument("--no-render", action="store_true", help="no camera frames (devices and world only)")
     p.add_argument("--truth", default="", metavar="FILE",
@@ -173,7 +176,8 @@ def _run(args: argparse.Namespace, sigs: _Signals) -> int:
     opt.render_on_demand = not args.always_render
     opt.truth_path = args.truth
     try:
-        live = LiveSim(args.scenario, opt, render=not args.no_render, seed=args.seed)
+        offsets = tuple(k * args.spacing_mm for k in range(args.robots))
+        live = LiveSim(args.scenario, opt, render=not args.no_render, seed=args.seed, robot_offsets=offsets)
     except (ConfigError, OSError, KeyError, ValueError) as e:  # OSError: no such scenario, bad --truth path
         if isinstance(e, ConfigError):
             raise
@@ -195,6 +199,8 @@ def _run(args: argparse.Namespace, sigs: _Signals) -> int:
             cam = sc.camera
             _say(f"scenario {sc.name} (seed {live.world.seed}), belt {'at ' + format(args.belt_pct, 'g') + ' %' if args.belt_pct else 'waits for the controller'}")
             _say(f"robot   {addr.robot}")
+            for k, more in enumerate(addr.more_robots, start=2):
+                _say(f"robot {k} {more} (its gripper and vacuum on units {10 * (k - 1) + 2} and {10 * (k - 1) + 3})")
             _say(f"modbus  {addr.modbus}")
             if addr.rtu:
                 _say(f"rtu     {addr.rtu}")

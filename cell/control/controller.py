@@ -256,7 +256,7 @@ class Controller:
 
     def _start_problem(self, inp: InputImage) -> tuple[FaultReason, str] | None:
         for st in self._line_stations():
-            dev = inp.station(st.index)
+            dev = st.devices(inp)
             if estop(dev):
                 return FaultReason.ESTOP, f"{self._who(st)}emergency stop pressed"
             if guard_open(dev):
@@ -267,7 +267,7 @@ class Controller:
         if bad is not None:
             return bad
         if self.cfg.degraded:  # it may start with robots stopped, not with none able to sort
-            problems = [station_problem(inp.station(st.index), self._who(st)) for st in self.stations]
+            problems = [station_problem(st.devices(inp), self._who(st)) for st in self.stations]
             if all(p is not None for p in problems):
                 return problems[0][0], "no robot can sort: " + "; ".join(p[1] for p in problems if p)  # type: ignore[index]
         return None
@@ -286,7 +286,7 @@ class Controller:
         if bad is not None:
             return bad
         for st in self._line_stations():
-            bad = station_problem(inp.station(st.index), self._who(st))
+            bad = station_problem(st.devices(inp), self._who(st))
             if bad is not None and bad[0] not in (FaultReason.ESTOP, FaultReason.GUARD_OPEN):
                 return bad
         if inp.conveyor.fault_code:
@@ -309,7 +309,7 @@ class Controller:
         f = self.cell.fault
         if f is None:
             return False
-        if any(estop(inp.station(st.index)) or (f.reason is FaultReason.GUARD_OPEN and guard_open(inp.station(st.index)))
+        if any(estop(st.devices(inp)) or (f.reason is FaultReason.GUARD_OPEN and guard_open(st.devices(inp)))
                for st in self._line_stations()):
             return False
         if f.reason in (FaultReason.DEVICE_LOST, FaultReason.DEVICE_ERROR, FaultReason.ROBOT_ERROR):
@@ -348,7 +348,7 @@ class Controller:
         if state is CellState.FAULT:
             return
         for st in self._line_stations():
-            dev = inp.station(st.index)
+            dev = st.devices(inp)
             if estop(dev):
                 self._fault(FaultReason.ESTOP, f"{self._who(st)}emergency stop pressed", now, events, robot)
                 return
@@ -445,7 +445,7 @@ class Controller:
         for st in self.stations:
             if st.fault is not None:
                 continue
-            bad = station_problem(inp.station(st.index))
+            bad = station_problem(st.devices(inp))
             if bad is None:
                 continue
             reason, detail = bad
@@ -466,7 +466,7 @@ class Controller:
         """``cell reset`` while the line runs degraded: the robots whose cause is gone sort again."""
         back = []
         for st in self.stations:
-            if st.fault is not None and station_problem(inp.station(st.index)) is None:
+            if st.fault is not None and station_problem(st.devices(inp)) is None:
                 st.fault = None
                 back.append(st.name)
                 events.append(Event("robot.back", (("robot", st.name),)))
@@ -620,20 +620,27 @@ class Controller:
         """The output image of a line of robots: the first's in its own fields, the others' in
         ``stations``."""
         state = self.cell.current
-        more = []
-        for st, cmds in zip(self.stations[1:], self._more_robot):
+        tools = []
+        for st in self.stations[1:]:
             if state is CellState.RUN and st.fault is None:
-                g, v = st.pick.gripper, st.pick.valve
-            elif state is CellState.RUN or state is CellState.FAULT:
-                g, v = st.open_gripper(), False
+                tools.append((st.pick.gripper, st.pick.valve))
+            elif state is CellState.RUN or state is CellState.FAULT or st.fault is not None:
+                tools.append((st.open_gripper(), False))
             else:
-                g, v = st.open_gripper() if st.fault is not None else GripperOut(GripperMode.IDLE, st.max_opening_mm,
-                                                                                   0.0), False
-            more.append(StationOut(tuple(cmds), g, v))
+                tools.append((GripperOut(GripperMode.IDLE, st.max_opening_mm, 0.0), False))
         if self.stations[0].fault is not None and state is CellState.RUN:
             gripper, valve = self.stations[0].open_gripper(), False
+        last = self._last_out
+        moves = any(self._more_robot)
+        # most scans change nothing: the same image again
+        if not robot and not events and not moves and not last.robot and not last.events \
+                and not any(o.robot for o in last.stations) and last.valve_on == valve and last.lamps is lamps \
+                and last.gripper == gripper and last.conveyor == self.belt and len(last.stations) == len(tools) \
+                and all(o.gripper == g and o.valve_on == v for o, (g, v) in zip(last.stations, tools)):
+            return last
+        more = tuple(StationOut(tuple(cmds), g, v) for cmds, (g, v) in zip(self._more_robot, tools))
         self._last_out = OutputImage(robot=robot, gripper=gripper, valve_on=valve, conveyor=self.belt, lamps=lamps,
-                                     events=events, stations=tuple(more))
+                                     events=events, stations=more)
         return self._last_out
 
 

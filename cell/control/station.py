@@ -51,25 +51,27 @@ class Station:
     def robot_in(self, inp: InputImage) -> RobotIn:
         return inp.robot if self.index == 0 else inp.stations[self.index - 1].robot
 
-    def devices(self, inp: InputImage) -> StationIn:
-        return inp.station(self.index)
+    def devices(self, inp: InputImage) -> StationIn | InputImage:
+        """This robot's robot, gripper, vacuum and safety inputs (for the first: the image itself,
+        which names them the same; no record is built in every scan)."""
+        return inp if self.index == 0 else inp.stations[self.index - 1]
 
     def open_gripper(self) -> GripperOut:
         return GripperOut(GripperMode.OPEN, self.max_opening_mm, 0.0)
 
 
-def estop(s: StationIn) -> bool:
+def estop(s: StationIn | InputImage) -> bool:
     """The e-stop reads pressed on a safety device that answers.  Before its first answer (or
     once it stops answering) the reading means nothing: the device's own health is the fault
     (device_lost while running; a start is refused)."""
     return s.safety.estop and s.safety.health is Health.OK
 
 
-def guard_open(s: StationIn) -> bool:
+def guard_open(s: StationIn | InputImage) -> bool:
     return not s.safety.guard_closed and s.safety.health is Health.OK
 
 
-def unhealthy(s: StationIn, prefix: str = "") -> tuple[FaultReason, str] | None:
+def unhealthy(s: StationIn | InputImage, prefix: str = "") -> tuple[FaultReason, str] | None:
     """This robot's devices: the first that is not OK, as a fault reason and a text."""
     for name in STATION_DEVICES:
         dev = getattr(s, name)
@@ -83,7 +85,7 @@ def unhealthy(s: StationIn, prefix: str = "") -> tuple[FaultReason, str] | None:
     return None
 
 
-def station_problem(s: StationIn, prefix: str = "") -> tuple[FaultReason, str] | None:
+def station_problem(s: StationIn | InputImage, prefix: str = "") -> tuple[FaultReason, str] | None:
     """Why this robot may not pick now (its zone's safety first), or None."""
     if estop(s):
         return FaultReason.ESTOP, f"{prefix}emergency stop pressed"

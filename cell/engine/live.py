@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from cell.config.devices import CameraSpec, RobotSpec
 from cell.config.loader import Config
 from cell.core.image import (GripperMode, GripperOut, Health, InputImage, OutputImage, RobotCommand, RobotOp,
-                             SafetyIn, VisionIn)
+                             SafetyIn, StationIn, VisionIn)
 from cell.core.log import get_logger
 from cell.io.devices import ModbusIO
 from cell.io.robot import RobotDriver
@@ -100,31 +101,65 @@ class BeltSpeedMeter:
         return None
 
 
+@dataclass
+class RobotDrivers:
+    """One robot's drivers on a line: its robot server's and its tool devices' (a zone's
+    safety device may be absent)."""
+
+    robot: RobotDriver
+    gripper: Any
+    vacuum: Any
+    safety: Any
+
+    def snapshot(self, now: int) -> StationIn:
+        return StationIn(self.robot.snapshot(), self.gripper.snapshot(now), self.vacuum.snapshot(now),
+                         self.safety.snapshot(now) if self.safety is not None else
+                         SafetyIn(False, True, now, Health.OK, monitored=False))
+
+
+def _robot_driver(cfg: Config, place: Any, addr: tuple[str, int] | None) -> RobotDriver:
+    rdev = cfg.devices.get(place.devices.get("robot", ""))
+    if not isinstance(rdev, RobotSpec):
+        raise ValueError(f"{cfg.file}: robot {place.name} has no device of kind robot")  # load_config requires one
+    host, port = addr or (rdev.host, rdev.port)
+    return RobotDriver(host, port, workspace_from(place.robot), poll_hz=rdev.poll_hz,
+                       timeout_s=rdev.timeout_ms / 1e3, stale_s=rdev.stale_ms / 1e3,
+                       server_delay_s=rdev.reply_delay_ms / 1e3, limits=limits_from(place.robot))
+
+
 class DriverPlant:
     def __init__(self, cfg: Config, *, modbus_tcp: tuple[str, int] | None = None,
-                 robot_addr: tuple[str, int] | None = None, vision: Any = None, ke_mm_per_count: float = 0.0):
+                 robot_addr: tuple[str, int] | None = None, vision: Any = None, ke_mm_per_count: float = 0.0,
+                 more_robot_addrs: tuple[tuple[str, int], ...] = ()):
+        """``robot_addr`` (and ``more_robot_addrs``, for a line's second robot on): where the
+        robot servers are, in place of the configured ones (``cell run --sim``)."""
         self.cfg = cfg
         self.modbus = ModbusIO.from_config(cfg.devices.values(), cfg.buses, tcp_override=modbus_tcp)
-        # the scan's images have one device of each kind, whatever cell.yaml calls it
-        self.dev = {kind: self.modbus.of_kind(kind) for kind in ("encoder", "conveyor", "gripper", "vacuum")}
-        self.safety = next((d for d in self.modbus.devices.values() if d.kind == "safety"), None)
+        places = cfg.robots
+        first = places[0].devices
+        by_name = self.modbus.devices
+        # the scan's images have the line's devices and each robot's, whatever cell.yaml calls them
+        self.dev = {"encoder": self.modbus.of_kind("encoder"), "conveyor": self.modbus.of_kind("conveyor"),
+                    "gripper": by_name[first["gripper"]], "vacuum": by_name[first["vacuum"]]}
+        self.safety = by_name.get(first.get("safety", ""))
         if self.safety is None:  # a cell without one runs on its hard-wired safety chain alone
             get_logger().warning("safety.unmonitored", config=str(cfg.file),
                          message="no safety device configured: this controller does not see the e-stop or the "
                                  "guard (add a device of kind safety to cell.yaml)")
-        rdev = cfg.device(RobotSpec)
-        if rdev is None:
-            raise ValueError(f"{cfg.file}: no device of kind robot")  # load_config requires one
-        host, port = robot_addr or (rdev.host, rdev.port)
-        self.robot = RobotDriver(host, port, workspace_from(cfg.robot), poll_hz=rdev.poll_hz,
-                                 timeout_s=rdev.timeout_ms / 1e3, stale_s=rdev.stale_ms / 1e3,
-                                 server_delay_s=rdev.reply_delay_ms / 1e3,
-                                 limits=limits_from(cfg.robot))
+        self.robot = _robot_driver(cfg, places[0], robot_addr)
+        self.more: list[RobotDrivers] = []
+        for k, place in enumerate(places[1:]):
+            d = place.devices
+            addr = more_robot_addrs[k] if k < len(more_robot_addrs) else None
+            self.more.append(RobotDrivers(_robot_driver(cfg, place, addr), by_name[d["gripper"]],
+                                          by_name[d["vacuum"]], by_name.get(d.get("safety", ""))))
         self.vision = vision  # a VisionSupervisor (snapshot() / drain()), or None
         self.belt_speed = BeltSpeedMeter(ke_mm_per_count or 1.0 / cfg.belt.counts_per_mm)
         self._halt_seq = 10 ** 9  # HALTs sent from outside the scan use their own sequence numbers
         self.modbus.start()
         self.robot.start()
+        for m in self.more:
+            m.robot.start()
         if self.vision is not None:
             self.vision.start()
 
@@ -143,7 +178,8 @@ class DriverPlant:
                           robot=self.robot.snapshot(),
                           safety=self.safety.snapshot(now) if self.safety is not None else
                           SafetyIn(False, True, now, Health.OK, monitored=False),
-                          vision=vis, detections=dets)
+                          vision=vis, detections=dets,
+                          stations=tuple(m.snapshot(now) for m in self.more) if self.more else ())
 
     def write(self, out: OutputImage) -> None:
         d = self.dev
@@ -152,6 +188,11 @@ class DriverPlant:
         d["vacuum"].apply(out.valve_on)
         if out.robot:
             self.robot.submit(out.robot)
+        for m, st in zip(self.more, out.stations):
+            m.gripper.apply(st.gripper)
+            m.vacuum.apply(st.valve_on)
+            if st.robot:
+                m.robot.submit(st.robot)
 
     def safe(self) -> None:
         """Robot halt, valve off, gripper open, belt per configuration — directly, from any thread."""
@@ -160,6 +201,10 @@ class DriverPlant:
         d = self.dev
         d["vacuum"].apply(False)
         d["gripper"].apply(GripperOut(GripperMode.OPEN, self.cfg.tools.max_opening_mm, 0.0))
+        for m, place in zip(self.more, self.cfg.robots[1:]):
+            m.robot.submit((RobotCommand(RobotOp.HALT, self._halt_seq),))
+            m.vacuum.apply(False)
+            m.gripper.apply(GripperOut(GripperMode.OPEN, place.tools.max_opening_mm, 0.0))
         if self.cfg.belt.on_stop == "stop":
             from cell.core.image import ConveyorOut
             d["conveyor"].apply(ConveyorOut())
@@ -170,7 +215,8 @@ class DriverPlant:
 
     def io_threads(self) -> tuple[Any, ...]:
         """The bus loops and the robot driver's thread (for their priorities)."""
-        return tuple(th for th in (*self.modbus.threads(), self.robot.thread) if th is not None)
+        return tuple(th for th in (*self.modbus.threads(), self.robot.thread, *(m.robot.thread for m in self.more))
+                     if th is not None)
 
     def worker_pids(self) -> tuple[int, ...]:
         """The vision worker's process (placed with the cell's other work, ``timing.other_cpus``)."""
@@ -179,7 +225,8 @@ class DriverPlant:
 
     def connected(self) -> bool:
         inp = self.read()
-        return all(getattr(inp, n).health is Health.OK for n in ("encoder", "conveyor", "gripper", "vacuum", "robot"))
+        return all(getattr(inp, n).health is Health.OK for n in ("encoder", "conveyor", "gripper", "vacuum", "robot")) \
+            and all(st.robot.health is st.gripper.health is st.vacuum.health is Health.OK for st in inp.stations)
 
     def ready(self) -> bool:
         """Every device connected and the camera delivering: a start before the first frame
@@ -198,11 +245,14 @@ class DriverPlant:
 
     def close(self) -> None:
         deadline = time.monotonic() + 0.3  # let the safe writes reach the devices
-        while time.monotonic() < deadline and (self.robot.pending() or self.modbus.busy()):
+        while time.monotonic() < deadline and (self.robot.pending() or self.modbus.busy()
+                                                or any(m.robot.pending() for m in self.more)):
             time.sleep(0.01)
         time.sleep(0.05)
         if self.vision is not None:
             self.vision.stop()
+        for m in self.more:
+            m.robot.stop()
         self.robot.stop()
         self.modbus.stop()
 
@@ -234,6 +284,10 @@ def build_live(cfg: Config, args: argparse.Namespace, record: Path | None):  # n
     s = cfg.sim
     calib = load_calibration_or_none(cfg)
     vision = build_vision(cfg, calib, f"net:{s.host}:{s.frame_port}") if calib is not None else None
+    # a line's next robots: the addresses the simulator reported (cell demo), else the next ports
+    more = tuple(getattr(args, "more_robots", None) or
+                 ((s.host, s.robot_port + k) for k in range(1, len(cfg.robots))))
     plant = DriverPlant(cfg, modbus_tcp=(s.host, s.modbus_port), robot_addr=(s.host, s.robot_port),
-                        vision=vision, ke_mm_per_count=calib.result.Ke if calib is not None else 0.0)
+                        vision=vision, ke_mm_per_count=calib.result.Ke if calib is not None else 0.0,
+                        more_robot_addrs=more)
     return _runtime(cfg, plant, record, calib)

@@ -17,10 +17,11 @@ def build_planner(cfg: Config, calibration: Any, *, synthetic_targets: int | Non
     from cell.track.planner import TrackingPlanner
     from cell.track.window import require_window_in_reach
 
-    result = getattr(calibration, "result", calibration)
-    require_window_in_reach(cfg, result)  # a window the robot cannot reach would never be picked
+    results = calibration.results() if hasattr(calibration, "results") else (calibration,)
+    for place, result in zip(cfg.robots, results):  # a window a robot cannot reach would never be picked
+        require_window_in_reach(cfg, result, place=place)
     # the search for the next pick runs outside the step (cell.engine.slackplan)
-    return TrackingPlanner(cfg, result, deferred=True)
+    return TrackingPlanner(cfg, results if len(cfg.robots) > 1 else results[0], deferred=True)
 
 
 def build_controller(cfg: Config, calibration: Any, synthetic: bool) -> Controller:

@@ -67,6 +67,20 @@ class Refusal:
 
 
 @dataclass(frozen=True)
+class RobotStatus:
+    """One robot along the line: its pick, its own fault (degraded running), its counts and
+    its position (from its driver)."""
+
+    name: str
+    pick: str
+    fault: FaultStatus | None
+    picks_ok: int
+    picks_failed: int
+    position: tuple[float, float, float, float]  # x, y, z mm and r degrees
+    health: str
+
+
+@dataclass(frozen=True)
 class CellStatus:
     state: str  # a CellState value
     fault: FaultStatus | None
@@ -82,6 +96,7 @@ class CellStatus:
     calibration: Mapping[str, Any] | None = None  # progress of `cell calibrate guide`
     recipes_reload: Mapping[str, Any] | None = None  # outcome of the latest reload request
     statistics: Mapping[str, Any] | None = None  # the statistics writer: on (counts) or off (why)
+    robots: tuple[RobotStatus, ...] = ()  # every robot along the line, upstream first
 
     def as_dict(self) -> dict[str, Any]:
         """Plain JSON values: enums by their lower-case name, tuples as lists."""
@@ -100,6 +115,7 @@ class CellStatus:
             "calibration": self.calibration,
             "recipes_reload": self.recipes_reload,
             "statistics": self.statistics,
+            "robots": [_plain(r) for r in self.robots],
         }
 
 
@@ -135,4 +151,13 @@ def cell_status(rt: CellRuntime, *, last_refusal: Refusal | None = None,
         calibration=calibration,
         recipes_reload=recipes_reload,
         statistics=statistics,
+        robots=tuple(_robot_status(st, rt.inputs) for st in getattr(ctl, "stations", ())),
     )
+
+
+def _robot_status(st: Any, inp: InputImage) -> RobotStatus:
+    f = st.fault
+    rb = st.devices(inp).robot
+    return RobotStatus(st.name, st.pick.state,
+                       None if f is None else FaultStatus(f.reason.value, f.detail, FAULT_ADVICE[f.reason]),
+                       st.picks_ok, st.picks_failed, (rb.x, rb.y, rb.z, rb.r), rb.health.name.lower())

@@ -30,10 +30,10 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable, Sequence
 
 from cell.sim.frame_link import Address, FrameServer, format_address
-from cell.sim.modbus_server import DevicesHandle, serve_devices
+from cell.sim.modbus_server import DevicesHandle, more_robot_peers, serve_devices
 from cell.sim.plant_devices import Plant, PlantParams
 from cell.sim.robot_model import RobotModel, RobotModelParams
 from cell.sim.robot_server import RobotServer
@@ -48,11 +48,14 @@ class LiveAddresses:
     modbus: str  # host:port
     rtu: str | None = None  # client end of the pty, e.g. /dev/pts/7
     frames: str | None = None  # host:port or unix:PATH (LiveSim only)
+    more_robots: tuple[str, ...] = ()  # host:port of the robot servers of a line's second robot on
 
-    def as_dict(self) -> dict[str, str | None]:
-        d: dict[str, str | None] = {"robot": self.robot, "modbus": self.modbus, "rtu": self.rtu}
+    def as_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"robot": self.robot, "modbus": self.modbus, "rtu": self.rtu}
         if self.frames is not None:
             d["frames"] = self.frames
+        if self.more_robots:
+            d["more_robots"] = list(self.more_robots)
         return d
 
     def to_json(self) -> str:
@@ -82,7 +85,8 @@ def live_addresses_from_json(line: str) -> dict:
     if not isinstance(d, dict) or "robot" not in d or "modbus" not in d:
         raise ValueError(f"live simulator line lacks robot/modbus addresses: {line!r}")
     out: dict = {"robot": _host_port(d["robot"], "robot"), "modbus": _host_port(d["modbus"], "modbus"),
-                 "rtu": d.get("rtu") or None, "frames": None, "camera_source": None}
+                 "rtu": d.get("rtu") or None, "frames": None, "camera_source": None,
+                 "more_robots": [_host_port(a, "more_robots") for a in d.get("more_robots") or ()]}
     fr = d.get("frames")
     if fr:
         if fr.startswith("unix:"):
@@ -232,31 +236,43 @@ class LiveOptions:
 
 
 class _Servers:
-    """Modbus peers + robot server around a plant and a robot model."""
+    """Modbus peers + robot server around a plant and a robot model; on a line of robots, one
+    robot server per robot (the next ports, or any free ones) and each robot's tool peers."""
 
-    def __init__(self, plant: Plant, robot: RobotModel, opt: LiveOptions):
+    def __init__(self, plant: Plant, robot: RobotModel, opt: LiveOptions,
+                 more: Sequence[tuple[Plant, RobotModel]] = ()):
         self.plant, self.robot, self.opt = plant, robot, opt
+        self.more = list(more)
         self.modbus: DevicesHandle | None = None
         self.robot_server: RobotServer | None = None
+        self.more_servers: list[RobotServer] = []
 
     def _serve_modbus(self, port: int) -> DevicesHandle:
         o = self.opt
-        return serve_devices(self.plant, o.host, port, rtu=o.rtu, baud=o.baud, realtime=True)
+        return serve_devices(self.plant, o.host, port, rtu=o.rtu, baud=o.baud, realtime=True,
+                             more=[(pl, more_robot_peers(k)) for k, (pl, _) in enumerate(self.more, start=1)])
 
-    def start(self) -> tuple[str, str, str | None]:
+    def start(self) -> tuple[str, str, str | None, tuple[str, ...]]:
         o = self.opt
         self.modbus = self._serve_modbus(o.modbus_port)
         try:
             self.robot_server = RobotServer(self.robot, o.host, o.robot_port, realtime=True)
             rport = self.robot_server.start()
+            more = []
+            for k, (_, model) in enumerate(self.more, start=1):
+                srv = RobotServer(model, o.host, o.robot_port + k if o.robot_port else 0, realtime=True)
+                self.more_servers.append(srv)
+                more.append(f"{o.host}:{srv.start()}")
         except OSError:
-            self.modbus.stop()
+            self.stop()
             raise
         m = self.modbus.tcp_address
         assert m is not None
-        return f"{o.host}:{rport}", f"{m[0]}:{m[1]}", self.modbus.rtu_path
+        return f"{o.host}:{rport}", f"{m[0]}:{m[1]}", self.modbus.rtu_path, tuple(more)
 
     def stop(self) -> None:
+        for srv in self.more_servers:
+            srv.stop()
         if self.robot_server is not None:
             self.robot_server.stop()
         if self.modbus is not None:
@@ -299,7 +315,7 @@ class LiveDevices:
         return self._servers.modbus
 
     def start(self) -> LiveAddresses:
-        robot, modbus, rtu = self._servers.start()
+        robot, modbus, rtu, _ = self._servers.start()
         self.loop.start()
         self.addresses = LiveAddresses(robot, modbus, rtu)
         return self.addresses
@@ -421,18 +437,20 @@ class LiveSim:
     """World + plant + robot + servers + frame server, in real time (see the module docstring)."""
 
     def __init__(self, scenario: str | object, opt: LiveOptions | None = None, render: bool = True,
-                 seed: int | None = None):
+                 seed: int | None = None, robot_offsets: tuple[float, ...] = (0.0,)):
         from cell.sim.lockstep_world import LockstepPlant
         from cell.sim.scenario import Scenario, by_name
         self.opt = opt or LiveOptions()
         self.scenario: Scenario = by_name(scenario) if isinstance(scenario, str) else scenario  # type: ignore[assignment]
         t0 = self.t0_ns = time.monotonic_ns()
-        self.lp = LockstepPlant.build(self.scenario, seed=seed, render=render, start_belt=False, t0_ns=t0)
+        self.lp = LockstepPlant.build(self.scenario, seed=seed, render=render, start_belt=False, t0_ns=t0,
+                                      robot_offsets=robot_offsets)
         self.world, self.plant, self.robot = self.lp.world, self.lp.plant, self.lp.robot
         if self.opt.belt_pct:
             self.plant.write("conveyor", "setpoint", self.opt.belt_pct)
             self.plant.write("conveyor", "command", "run_forward")
-        self._servers = _Servers(self.plant, self.robot, self.opt)
+        self._servers = _Servers(self.plant, self.robot, self.opt,
+                                 more=list(zip(self.lp.plants[1:], self.lp.robots[1:])))
         self.frame_server = FrameServer(self.opt.frames)
         self.frame_stats = FrameStats()
         self._renderer: ThreadedRenderer | None = None
@@ -502,7 +520,7 @@ class LiveSim:
         self._servers.restart_modbus()
 
     def start(self) -> LiveAddresses:
-        robot, modbus, rtu = self._servers.start()
+        robot, modbus, rtu, more = self._servers.start()
         try:
             faddr = self.frame_server.start()
         except OSError:
@@ -517,7 +535,7 @@ class LiveSim:
         if cam is not None:
             cam.enabled = not self.opt.render_on_demand
         self.loop.start()
-        self.addresses = LiveAddresses(robot, modbus, rtu, format_address(faddr))
+        self.addresses = LiveAddresses(robot, modbus, rtu, format_address(faddr), more)
         return self.addresses
 
     def stop(self) -> None:

@@ -251,19 +251,28 @@ def _unit_of(framer: FramerType):  # type: ignore[no-untyped-def]
     return lambda data: data[0] if data else -1
 
 
+def more_robot_peers(k: int) -> tuple[tuple[str, int], ...]:
+    """Robot ``k``'s tool peers (k >= 1) on a line of robots: the reference gripper and vacuum
+    on the units ten further per robot (``cell.config.robots.replicate`` names the same)."""
+    return (("rmaxis-ref", 2 + 10 * k), ("vacuum-ref", 3 + 10 * k))
+
+
 def serve_devices(plant: Plant, host: str = "127.0.0.1", port: int = 0, rtu: bool = True, *,
                   baud: int = 38400, realtime: bool = True,
-                  peers: Sequence[tuple[str, int]] = REFERENCE_PEERS) -> DevicesHandle:
+                  peers: Sequence[tuple[str, int]] = REFERENCE_PEERS,
+                  more: Sequence[tuple[Plant, Sequence[tuple[str, int]]]] = ()) -> DevicesHandle:
     """Start the simulated peers in a background thread; returns once they listen.
 
     ``peers`` are (profile name or path, unit id).  ``realtime`` advances the plant to
     ``time.monotonic_ns()`` before each request (live runs); a lockstep world passes False
-    and calls ``plant.advance`` itself.
+    and calls ``plant.advance`` itself.  ``more``: further plants (the tool devices of more
+    robots along a line) with their own peers, on the same bus.
     """
     faults = _Faults()
-    profiles = [(load_profile(name), unit) for name, unit in peers]
+    profiles = [(load_profile(name), unit, plant) for name, unit in peers]
+    profiles += [(load_profile(name), unit, other) for other, its in more for name, unit in its]
     # one RM-Axis per unit, shared by the TCP and RTU servers (its command table is memory)
-    rmaxis = {u: RMAxisPeer(plant, p) for p, u in profiles if p.kind == "gripper"}
+    rmaxis = {u: RMAxisPeer(pl, p) for p, u, pl in profiles if p.kind == "gripper"}
     cable = PtyCable(baud) if rtu else None
     loop = asyncio.new_event_loop()
     started = threading.Event()
@@ -281,8 +290,8 @@ def serve_devices(plant: Plant, host: str = "127.0.0.1", port: int = 0, rtu: boo
 
     async def _start() -> None:
         def devs() -> list[SimDevice]:
-            return [_rmaxis_device(u, rmaxis[u], plant, faults, realtime) if u in rmaxis
-                    else _sim_device(u, p, plant, faults, realtime) for p, u in profiles]
+            return [_rmaxis_device(u, rmaxis[u], pl, faults, realtime) if u in rmaxis
+                    else _sim_device(u, p, pl, faults, realtime) for p, u, pl in profiles]
         tcp = ModbusTcpServer(devs(), address=(host, port), trace_packet=trace(FramerType.SOCKET))
         await tcp.serve_forever(background=True)
         servers.append(tcp)
@@ -316,11 +325,11 @@ def serve_devices(plant: Plant, host: str = "127.0.0.1", port: int = 0, rtu: boo
     addr = result["tcp"]
     return DevicesHandle(tcp_address=(str(addr[0]), int(addr[1])),  # type: ignore[index]
                          rtu_path=cable.client_path if cable else None,
-                         units={u: p.name for p, u in profiles}, _loop=loop, _thread=thread,
+                         units={u: p.name for p, u, _ in profiles}, _loop=loop, _thread=thread,
                          _servers=servers, _cable=cable, _faults=faults)
 
 
-__all__ = ["DevicesHandle", "PtyCable", "REFERENCE_PEERS", "serve_devices"]
+__all__ = ["DevicesHandle", "PtyCable", "REFERENCE_PEERS", "more_robot_peers", "serve_devices"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -245,7 +245,8 @@ class RealTimePlant:
         seed = sc.seed if seed is None else seed
         params = RobotModelParams(seed=seed) if robot_noise else RobotModelParams(seed=seed, noise_mm=0.0,
                                                                                   noise_deg=0.0)
-        self.sim = LockstepPlant.build(sc, seed=seed, start_belt=False, spawn=spawn, t0_ns=clock(), robot=params)
+        self.sim = LockstepPlant.build(sc, seed=seed, start_belt=False, spawn=spawn, t0_ns=clock(), robot=params,
+                                       robot_offsets=tuple(p.offset_mm for p in cfg.robots))
         self.images = PlantImages(self.sim, cfg)
         self._out: OutputImage | None = None  # written, not applied yet
         self._image: InputImage | None = None  # sensed, not read yet
@@ -267,20 +268,26 @@ class RealTimePlant:
         return inp
 
     def write(self, out: OutputImage) -> None:
-        if self._out is not None and self._out.robot:  # not serviced since: keep its robot requests
-            out = replace(out, robot=self._out.robot + out.robot)
+        prev = self._out
+        if prev is not None:  # not serviced since: keep its robot requests (every robot's)
+            if prev.robot:
+                out = replace(out, robot=prev.robot + out.robot)
+            if any(st.robot for st in prev.stations):
+                out = replace(out, stations=tuple(replace(b, robot=a.robot + b.robot)
+                                                  for a, b in zip(prev.stations, out.stations)))
         self._out = out
 
     def safe(self) -> None:
         # from any thread (the watchdog's): the robot model and the device peers hold their own locks
         self._out = None
-        self.sim.robot.halt()
-        plant = self.sim.plant
+        for robot in self.sim.robots or [self.sim.robot]:
+            robot.halt()
         if self.cfg.belt.on_stop == "stop":
-            plant.write("conveyor", "command", "stop")
-        plant.write("gripper", "valve", "off")
-        plant.write("gripper", "target", min(self.cfg.tools.max_opening_mm, plant.params.gripper_max_mm))
-        plant.write("gripper", "command", "move")
+            self.sim.plant.write("conveyor", "command", "stop")
+        for plant, place in zip(self.sim.plants or [self.sim.plant], self.cfg.robots):
+            plant.write("gripper", "valve", "off")
+            plant.write("gripper", "target", min(place.tools.max_opening_mm, plant.params.gripper_max_mm))
+            plant.write("gripper", "command", "move")
 
     def close(self) -> None:
         pass

@@ -172,6 +172,8 @@ class RobotPlanner:
         self.bins = bins
         self.robot_cfg = robot_cfg
         self.plan: PickPlan | None = None  # the pick running now
+        # targets this robot tried and handed on to the robots after it: not tried here again
+        self.handed_on: tuple[int, ...] = ()
         # a plan that would wait longer than this for its object to enter the window is not
         # started yet (the robot stays where it is; something better may come)
         self.start_wait_s = start_wait_s
@@ -207,7 +209,8 @@ class RobotPlanner:
             return self._start(plan, offer.place, now_ns)
         if table.version == self._replan_version and now_ns < self._replan_at_ns:
             return None  # nothing changed since the last look found nothing to start
-        plan = self.policy.choose(now_ns, inp.robot, table, trk.belt)  # the controller's view: this robot's
+        plan = self.policy.choose(now_ns, inp.robot, table, trk.belt,  # the controller's view: this robot's
+                                  self.handed_on)
         if plan is None or plan.wait_s > self.start_wait_s:
             self._wait_for(plan, now_ns)
             return None
@@ -225,7 +228,7 @@ class RobotPlanner:
         pol = self.policy
         pol.notes = []
         try:
-            plan = pol.choose(at_ns, robot, table, trk.belt)
+            plan = pol.choose(at_ns, robot, table, trk.belt, self.handed_on)
         finally:
             notes, pol.notes = tuple(pol.notes), None
         if plan is None or plan.wait_s > self.start_wait_s:
@@ -295,6 +298,7 @@ class RobotPlanner:
             table.release(tid, str(result))  # back in the queue while it is in the window
         elif t is not None and result in _RETRYABLE and self.index + 1 < len(self.line.robots):
             table.release(tid, str(result))  # the next robot along the line may still take it
+            self.handed_on = (*self.handed_on[-15:], tid)
         else:
             table.mark_missed(tid, str(result), now_ns)
         if self.plan is not None and self.plan.target_id == tid:

@@ -22,13 +22,15 @@ from cell.track.tools import SUCTION, tool_offset
 _YAWS = (-90.0, -45.0, 0.0, 45.0, 90.0)
 
 
-def window_reach(cfg: Any, calibration: Any, n_along: int = 12, n_across: int = 13) -> dict[str, float]:
-    """The share of sampled window points the robot reaches with each tool in use (0..1)."""
+def window_reach(cfg: Any, calibration: Any, n_along: int = 12, n_across: int = 13, *,
+                 place: Any = None) -> dict[str, float]:
+    """The share of sampled window points the robot reaches with each tool in use (0..1);
+    ``place``: a robot along the line (its tools and workspace; default the first)."""
     frame = calibration if isinstance(calibration, BeltFrame) else BeltFrame.from_calib(calibration)
     up, down = window_from_frame(frame)
     belt = BeltMap(frame)
-    tools = ToolGeometry.from_config(cfg.tools)
-    ws = workspace_from(cfg.robot)
+    tools = ToolGeometry.from_config(cfg.tools if place is None else place.tools)
+    ws = workspace_from(cfg.robot if place is None else place.robot)
     width = float(cfg.belt.width_mm)
     heights: dict[str, set[float]] = {}
     for r in cfg.recipes:
@@ -49,17 +51,18 @@ def window_reach(cfg: Any, calibration: Any, n_along: int = 12, n_across: int = 
     return out
 
 
-def require_window_in_reach(cfg: Any, calibration: Any) -> dict[str, float]:
+def require_window_in_reach(cfg: Any, calibration: Any, *, place: Any = None) -> dict[str, float]:
     """:func:`window_reach`, raising :class:`ConfigError` for a tool that reaches none of it."""
-    reach = window_reach(cfg, calibration)
+    reach = window_reach(cfg, calibration, place=place)
     problems = []
+    who = f"robot {place.name}: " if place is not None and len(cfg.robots) > 1 else ""
     for tool, share in reach.items():
         if share == 0.0:
             cats = sorted(r.category for r in cfg.recipes if r.enabled and
                           (SUCTION if RecipeView.from_config(r).tool == SUCTION else "gripper") == tool)
             option = f"tools.{tool}.offset_mm"
             problems.append(Problem(str(cfg.file), 1, 1, option,
-                                    f"no point of the pick window is within the robot's reach for the {tool} "
+                                    f"{who}no point of the pick window is within the robot's reach for the {tool} "
                                     f"(offset {list(getattr(cfg.tools, tool).offset_mm)} mm): the cell would never "
                                     f"pick {', '.join(cats)}; check {option}, robot.workspace and the calibration"))
     if problems:
