@@ -207,7 +207,9 @@ def test_live_addresses_from_json() -> None:
     d = live_addresses_from_json('{"robot": "127.0.0.1:43000", "modbus": "127.0.0.1:5020", "rtu": "/dev/pts/3",'
                                  ' "frames": "127.0.0.1:43100"}\n')
     assert d == {"robot": ("127.0.0.1", 43000), "modbus": ("127.0.0.1", 5020), "rtu": "/dev/pts/3",
-                 "frames": ("127.0.0.1", 43100), "camera_source": "net:127.0.0.1:43100"}
+                 "frames": ("127.0.0.1", 43100), "camera_source": "net:127.0.0.1:43100", "more_robots": []}
+    d = live_addresses_from_json('{"robot": "h:1", "modbus": "h:2", "more_robots": ["h:3", "h:4"]}')
+    assert d["more_robots"] == [("h", 3), ("h", 4)]  # a line's second robot and the ones after it
     d = live_addresses_from_json('{"robot": "h:1", "modbus": "h:2", "rtu": null, "frames": "unix:/tmp/f.sock"}')
     assert d["rtu"] is None and d["frames"] == "/tmp/f.sock" and d["camera_source"] == "net:unix:/tmp/f.sock"
     assert parse_net_spec(d["camera_source"]) == "/tmp/f.sock"
