@@ -50,11 +50,13 @@ def _per_robot(names: tuple[str, ...], picks: list[dict[str, Any]], records: lis
     labels = {r["oid"]: r["label"] for r in records if r["kind"] == "spawn"}
     for k, name in enumerate(names):
         mine = [p for p in picks if p.get("robot", names[0]) == name]
+        ok_ends = [p["t_end_ns"] / 1e9 for p in mine if p["result"] == "ok"]
         binned = [r for r in records if r["kind"] == "fate" and r["fate"] == "binned" and r.get("robot", 0) == k]
         right = sum(1 for r in binned if bin_for_label.get(labels.get(r["oid"], "")) == r.get("bin"))
         out[name] = {"picks": len(mine), "picks_ok": sum(1 for p in mine if p["result"] == "ok"),
                      "binned": len(binned), "successful": right,
-                     "picks_per_hour": right / hours if hours else 0.0}
+                     "picks_per_hour": right / hours if hours else 0.0,
+                     "last_ok_s": max(ok_ends) if ok_ends else None}
     return out
 
 
@@ -140,6 +142,8 @@ def run_sort_bench(cfg: Config, scenario_name: str, *, policy: str = "intercept"
         "robots": _per_robot(names, picks, records, bin_for_label, hours),
         "line": {**_line_check(timeline, picks), "robots": len(names), "offsets_mm": list(offsets),
                  "stopped": stopped, "degraded": cell.cfg.degraded},
+        "state": cell.ctl.cell.state,
+        "fault": None if cell.ctl.cell.fault is None else cell.ctl.cell.fault.reason.value,
         "wall_s": run.wall_s, "realtime_factor": run.sim_s / run.wall_s if run.wall_s else math.nan,
         "host": f"{platform.node()} {os.cpu_count()} cores {platform.machine()}",
     }
