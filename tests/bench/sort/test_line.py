@@ -15,7 +15,7 @@ def _run(capsys, *extra: str) -> dict:  # noqa: ANN001
 
 
 def test_one_robot_stopped_mid_run_leaves_its_targets_to_the_other(capsys) -> None:  # noqa: ANN001
-    d = _run(capsys, "--fault", "r1@25:estop")
+    d = _run(capsys, "--fault", "r1@20:estop", "--minutes", "0.6")
     one, line = d["one_robot"], d["line"]
     assert one["seed"] == line["seed"] and one["calibration"]["chain"] == line["calibration"]["chain"]
     assert line["line"]["robots"] == 2 and one["line"]["robots"] == 1
@@ -23,10 +23,10 @@ def test_one_robot_stopped_mid_run_leaves_its_targets_to_the_other(capsys) -> No
     assert line["line"]["assigned_twice"] == 0 and line["line"]["picked_twice"] == 0
     (stop,) = line["line"]["stopped"]
     assert stop["robot"] == "r1" and stop["reason"] == "estop" and stop["running"] == ["r2"]
-    assert 24.9 < stop["t_s"] < 25.1
+    assert 19.9 < stop["t_s"] < 20.1
     r1, r2 = line["robots"]["r1"], line["robots"]["r2"]
-    assert r1["last_ok_s"] is not None and r1["last_ok_s"] <= 25.1  # r1 sorted before its stop, not after
-    assert r2["last_ok_s"] is not None and r2["last_ok_s"] > 30.0 and r2["successful"] > 0  # r2 sorts on
+    assert r1["last_ok_s"] is not None and r1["last_ok_s"] <= 20.1  # r1 sorted before its stop, not after
+    assert r2["last_ok_s"] is not None and r2["last_ok_s"] > 25.0 and r2["successful"] > 0  # r2 sorts on
     assert line["state"] == "run" and line["fault"] is None
     assert line["purity"] == 1.0
     assert d["ratio"] == line["successful"] / one["successful"]
