@@ -146,8 +146,11 @@ def chain_error(calib: CalibFile, scenario: Scenario, grid_step_mm: float = 50.0
 
     g = robot_geometry(scenario.truth, robot, offset_mm)
     cam = calib.camera
+    from cell.track.params import BeltFrame, on_the_line
+
     res = calib.results()[robot]
     line = calib.result
+    T_BR = on_the_line(BeltFrame.from_calib(res), BeltFrame.from_calib(line)).T_BR if robot else res.T_BR
     from cell.sim.camera import CameraModel as TrueCamera
 
     true_cam = TrueCamera(g.camera)
@@ -166,7 +169,7 @@ def chain_error(calib: CalibFile, scenario: Scenario, grid_step_mm: float = 50.0
                 c, s_ = math.cos(line.theta), math.sin(line.theta)
                 bx = c * board[0] + s_ * board[1] + line.Ke * counts
                 by = -s_ * board[0] + c * board[1]
-                p = (res.T_BR @ np.array([bx, by, 0.0, 1.0]))[:3]
+                p = (T_BR @ np.array([bx, by, 0.0, 1.0]))[:3]
                 truth = g.to_robot(np.array([x_w + travel, y_w, 0.0]))
                 if not (up <= x_w + travel <= down):
                     continue

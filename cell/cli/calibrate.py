@@ -22,7 +22,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     csub.required = True
 
     p = csub.add_parser("solve", help="solve a touch log (robot <-> belt <-> encoder)")
-    p.add_argument("touches", help="touch log YAML")
+    p.add_argument("touches", nargs="+",
+                   help="touch log YAML; on a line of robots one per robot, upstream first (r1.yaml r2.yaml ...)")
+    p.add_argument("--names", default="",
+                   help="the robots' names for several touch logs, comma separated (default r1,r2,...)")
     p.add_argument("--method", choices=("paper", "joint"), default="joint",
                    help="paper = eqs. 4-22 as published; joint = one least-squares fit of all touches (default)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -96,26 +99,49 @@ def cmd_solve(args: argparse.Namespace) -> int:
     from cell.calib.solve import SolveError
     from cell.calib.touches import read_touch_log
 
-    log = read_touch_log(args.touches)  # ConfigError -> file:line list by the top-level cli
-    try:
-        checks, res, out = solve_report(log, args.method)
-        camera = _load_camera(args.camera) if args.camera else None
-    except (SolveError, CalibFileError) as exc:
-        print(f"{args.touches}: cannot solve: {exc}", file=sys.stderr)
+    names = [n.strip() for n in args.names.split(",") if n.strip()] or [f"r{k + 1}" for k in range(len(args.touches))]
+    if len(names) != len(args.touches) or len(set(names)) != len(names):
+        print(f"--names: give one distinct name per touch log ({len(args.touches)}), got {args.names!r}",
+              file=sys.stderr)
         return 2
+    logs = [read_touch_log(t) for t in args.touches]  # ConfigError -> file:line list by the top-level cli
+    solved = []
+    for path, log in zip(args.touches, logs):
+        try:
+            solved.append(solve_report(log, args.method))
+        except SolveError as exc:
+            print(f"{path}: cannot solve: {exc}", file=sys.stderr)
+            return 2
+    e0 = {round(log.e0, 3) for log in logs}
+    if len(e0) > 1:
+        print(f"{', '.join(args.touches)}: the touch logs have different e0 {sorted(e0)}: every robot of a line "
+              "touches the one board photographed once (step 1) — calibrate the line in one session", file=sys.stderr)
+        return 2
+    try:
+        camera = _load_camera(args.camera) if args.camera else None
+    except CalibFileError as exc:
+        print(f"{args.camera}: {exc}", file=sys.stderr)
+        return 2
+    outs = [o for _, _, o in solved]
     if args.json:
-        print(json.dumps(out))
+        print(json.dumps(outs[0] if len(outs) == 1 else {"robots": dict(zip(names, outs))}))
     else:
-        _print_solve(out, log)
+        for name, o, log in zip(names, outs, logs):
+            if len(logs) > 1:
+                print(f"robot {name} ({log.path}):")
+            _print_solve(o, log)
+    ok = all(c.ok for c, _, _ in solved)
     if args.write:
-        if not checks.ok and not args.force:
+        if not ok and not args.force:
             print(f"not written: the touch checks failed (redo the named touches, or --force)", file=sys.stderr)
             return 2
-        cf = CalibFile(res, camera, inputs=log.to_dict(), validation=out["validation"], encoder_wrap=log.wrap)
+        first = logs[0]
+        cf = CalibFile(solved[0][1], camera, inputs=first.to_dict(), validation=outs[0]["validation"],
+                       encoder_wrap=first.wrap, others=tuple((n, r) for n, (_, r, _) in zip(names[1:], solved[1:])))
         path = write_calibration(args.calfile, cf)
         if not args.json:
             print(f"written {path}" + ("" if camera else " (no camera part: add --camera CAMERA.yaml)"))
-    return 0 if checks.ok else 2
+    return 0 if ok else 2
 
 
 def _print_solve(out: dict[str, Any], log: Any) -> None:

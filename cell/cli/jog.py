@@ -80,6 +80,7 @@ class JogTool:
     fd_in: int = 0
     out: TextIO = field(default_factory=lambda: sys.stdout)
     poll_s: float = 0.25
+    robot: int = 1  # which robot along the line the moves, the gripper and the valve are for (1 = the first)
     step_index: int = 2  # 10 mm
     status: dict[str, Any] = field(default_factory=dict)
     message: str = ""
@@ -127,6 +128,8 @@ class JogTool:
         if self.running:
             self.message = "the cell is running: jog is disabled (stop it with `cell stop`)"
             return False
+        if self.robot > 1 and not {"belt", "home"} & set(args):
+            args = {**args, "robot": self.robot}
         try:
             self.client.call("jog", **args)
         except CellRefused as e:
@@ -168,6 +171,11 @@ class JogTool:
         robot, conv = _dev(s, "robot"), _dev(s, "conveyor")
         grip, vac = _dev(s, "gripper"), _dev(s, "vacuum")
         state = s.get("state", "?") if s else "not connected"
+        line = s.get("robots") if isinstance(s.get("robots"), list) else []
+        if self.robot > 1 and len(line) >= self.robot:  # another robot of the line: its position
+            mine = line[self.robot - 1]
+            robot = dict(zip("xyzr", mine.get("position") or ()))
+            state = f"{state}, robot {mine.get('name')}"
         pos = "  ".join(f"{a} {_num(robot.get(a)):+9.2f}" if _num(robot.get(a)) is not None
                         else f"{a}         ?" for a in "xyzr")
         moving = " (moving)" if robot.get("moving") else ""
@@ -253,6 +261,6 @@ class JogTool:
 
 
 def run_jog(client: ApiClient, fd_in: int = 0, out: TextIO | None = None,
-            poll_s: float = 0.25) -> int:
-    """Entry point for `cell jog`."""
-    return JogTool(client, fd_in=fd_in, out=out or sys.stdout, poll_s=poll_s).run()
+            poll_s: float = 0.25, robot: int = 1) -> int:
+    """Entry point for `cell jog` (``robot``: its number along a line of robots)."""
+    return JogTool(client, fd_in=fd_in, out=out or sys.stdout, poll_s=poll_s, robot=robot).run()

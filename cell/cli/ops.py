@@ -200,14 +200,32 @@ def cmd_recipes(args: argparse.Namespace, client: ApiClient) -> int:
 def cmd_jog(args: argparse.Namespace, client: ApiClient) -> int:
     from cell.cli.jog import run_jog
 
-    return run_jog(client)
+    return run_jog(client, robot=args.robot)
 
 
 # ---------------------------------------------------------------- calibrate guide
 
 def finish_calibration(result: Mapping[str, Any], out_path: Path, method: str,
                        write: Callable[[str], None]) -> int:
-    """Write the touch log, check and solve it, show the residuals and what to redo."""
+    """Write the touch log, check and solve it, show the residuals and what to redo; on a line
+    of robots one touch log per robot (the first at ``out_path``, the others beside it)."""
+    robots = result.get("robots")
+    if not robots:
+        return _finish_one(result, out_path, method, write)
+    paths, rc = [], EXIT_OK
+    for k, r in enumerate(robots):
+        path = out_path if k == 0 else out_path.with_name(f"{out_path.stem}-{r['name']}{out_path.suffix}")
+        write(f"robot {r['name']}:")
+        rc = max(rc, _finish_one(r, path, method, write, hint=False))
+        paths.append(str(path))
+    if rc == EXIT_OK:
+        write(f"good.  Store them with: cell calibrate solve {' '.join(paths)} "
+              f"--names {','.join(r['name'] for r in robots)} --write")
+    return rc
+
+
+def _finish_one(result: Mapping[str, Any], out_path: Path, method: str, write: Callable[[str], None],
+                hint: bool = True) -> int:
     import numpy as np
 
     from cell.calib.board import BoardSpec
@@ -235,7 +253,8 @@ def finish_calibration(result: Mapping[str, Any], out_path: Path, method: str,
     if not checks.ok:
         write("the touch checks failed: redo the named touch(es) — `cell calibrate guide` again")
         return EXIT_REFUSED
-    write(f"good.  Store it with: cell calibrate solve {out_path} --write")
+    if hint:
+        write(f"good.  Store it with: cell calibrate solve {out_path} --write")
     return EXIT_OK
 
 
@@ -281,15 +300,17 @@ def calibrate_guide(client: ApiClient, inp: Any = None, out: Any = None, *,
 
     state, cal, ref = look()
     refusal_seq = ref.get("seq")
-    shown: tuple[str, str] = ("", "")
+    shown: tuple[str, str, str] = ("", "", "")
     checked = ""
     while True:
         if ref.get("seq") != refusal_seq:
             refusal_seq = ref.get("seq")
             write(f"refused: {ref.get('reason')}")
-        view = (state, progress(state, cal))
+        view = (state, progress(state, cal), str(cal.get("robot", "")))
         if view != shown:
-            if state != shown[0] and state in STEP_TEXT:
+            if (state != shown[0] or view[2] != shown[2]) and state in STEP_TEXT:
+                if view[2] and state in ("calibrate_2", "calibrate_3"):
+                    write(f"robot {view[2]} touches now (jog it with `cell jog --robot N`, N its number on the line)")
                 write(STEP_TEXT[state])
                 write(GUIDE_KEYS)
             shown = view
@@ -411,6 +432,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=_guard(cmd_recipes), ops_cmd="recipes")
     p = sub.add_parser("jog", help="move the robot, belt, gripper and valve from the keyboard")
     _common(p)
+    p.add_argument("--robot", type=int, default=1, choices=range(1, 9), metavar="N",
+                   help="on a line of robots: jog robot N (1 = the first along the belt)")
     p.set_defaults(func=_guard(cmd_jog), ops_cmd="jog")
     register_calibrate_guide(_calibrate_subparsers(sub))
 

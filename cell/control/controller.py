@@ -44,6 +44,8 @@ class CalibrationSession:
     upstream: dict[int, tuple[float, float, float]] = field(default_factory=dict)
     downstream: dict[int, tuple[float, float, float]] = field(default_factory=dict)
     captures: int = 0
+    robot: int = 0  # the robot along the line touching now (steps 2-3 are done by each in turn)
+    done: list[tuple[tuple[str, object], ...]] = field(default_factory=list)  # the robots before it
 
 
 _LINE_DEVICES = ("encoder", "conveyor")  # the line's own; each robot's are in cell.control.station
@@ -64,6 +66,7 @@ class PendingJog:
     robot_seq: int
     cmd_seq: int
     deadline_ns: int
+    robot: int = 0  # which robot along the line
 
 
 # What step answers a command: True accepted, False refused (the text says what happened or
@@ -340,6 +343,8 @@ class Controller:
         self.pending_jogs = []
         self.jog_gripper = GripperOut(GripperMode.OPEN, self.cfg.tools.max_opening_mm, 0.0)
         self.jog_valve = False
+        for st in self.stations[1:]:
+            st.jog_gripper, st.jog_valve = st.open_gripper(), False
         if self.cfg.belt.on_stop == "stop":
             self.belt = ConveyorOut()
 
@@ -505,14 +510,16 @@ class Controller:
                 n = 0
             if not 1 <= n <= 4:
                 return False, f"touch number must be 1..4, got {arg!r}"
-            if inp.robot.health is not Health.OK or inp.encoder.health is not Health.OK:
+            rb = self.stations[cal.robot].robot_in(inp)
+            if rb.health is not Health.OK or inp.encoder.health is not Health.OK:
                 return False, "robot or encoder not fresh; touch again"
-            p = (inp.robot.x, inp.robot.y, inp.robot.z)
+            p = (rb.x, rb.y, rb.z)
             (cal.upstream if state is CellState.CALIBRATE_2 else cal.downstream)[n] = p
             (cal.e1 if state is CellState.CALIBRATE_2 else cal.e2).append(inp.encoder.count)
             events.append(Event("calib.touch", (("step", 2 if state is CellState.CALIBRATE_2 else 3), ("n", n),
-                                                ("robot", p), ("encoder", inp.encoder.count))))
-            return True, f"marker {n} touched"
+                                                ("robot", p), ("encoder", inp.encoder.count))
+                                + self._calib_who()))
+            return True, f"marker {n} touched" + (f" by {self.stations[cal.robot].name}" if self.several else "")
         if arg != "next":
             return False, f"unknown calibration action {arg!r} in {state.value}"
         if state is CellState.CALIBRATE_1:
@@ -522,16 +529,33 @@ class Controller:
             return False, f"touch markers {missing} first"
         elif state is CellState.CALIBRATE_3 and 1 not in cal.downstream:
             return False, "touch marker 1 at the downstream line first"
-        cell.fire("next_step")
         if state is CellState.CALIBRATE_3:
-            events.append(Event("calib.touches", (
-                ("e0", cal.e0), ("e1", sum(cal.e1) / len(cal.e1)), ("e2", sum(cal.e2) / len(cal.e2)),
-                ("upstream", tuple(cal.upstream[i] for i in range(1, 5))),
-                ("downstream", tuple(cal.downstream[i] for i in sorted(cal.downstream))))))
+            touched = (("e1", sum(cal.e1) / len(cal.e1)), ("e2", sum(cal.e2) / len(cal.e2)),
+                       ("upstream", tuple(cal.upstream[i] for i in range(1, 5))),
+                       ("downstream", tuple(cal.downstream[i] for i in sorted(cal.downstream))))
+            if cal.robot + 1 < len(self.stations):  # the next robot touches the board at its own lines
+                cal.done.append(touched)
+                cal.robot += 1
+                cal.e1, cal.e2, cal.upstream, cal.downstream = [], [], {}, {}
+                cell.fire("next_robot")
+                events.append(Event("calib.step", (("step", 2),) + self._calib_who()))
+                return True, f"calibration step 2 for {self.stations[cal.robot].name}: run the belt on to its " \
+                             "upstream line"
+            cell.fire("next_step")
+            first = cal.done[0] if cal.done else touched
+            more = ()
+            if self.several:
+                more = (("robots", tuple((("name", st.name),) + t for st, t in zip(self.stations, (*cal.done, touched)))),)
+            events.append(Event("calib.touches", (("e0", cal.e0),) + first + more))
             return True, "touches complete; the cell is idle"
+        cell.fire("next_step")
         step = 2 if state is CellState.CALIBRATE_1 else 3
-        events.append(Event("calib.step", (("step", step),)))
+        events.append(Event("calib.step", (("step", step),) + (self._calib_who() if step == 3 else ())))
         return True, f"calibration step {step}"
+
+    def _calib_who(self) -> tuple[tuple[str, object], ...]:
+        """Which robot a calibration event is about (a line of robots only)."""
+        return (("who", self.stations[self.calib.robot].name),) if self.several else ()
 
     # -- jog -----------------------------------------------------------------------------------
     def _jog(self, cmd: Command, inp: InputImage, now: int, events: list[Event],
@@ -551,37 +575,49 @@ class Controller:
             self.belt = {"forward": ConveyorOut(True, True, speed), "reverse": ConveyorOut(True, False, speed),
                          "stop": ConveyorOut()}[jog.value]
             return True, f"belt {jog.value}"
+        if not 0 <= jog.robot < len(self.stations):
+            return False, f"there is no robot {jog.robot + 1} along the line (it has {len(self.stations)})"
+        st = self.stations[jog.robot]
+        who = f"{st.name}'s " if self.several else ""
         if jog.action is JogAction.GRIPPER:
-            self.jog_gripper = GripperOut(GripperMode.OPEN, cfg.tools.max_opening_mm, 0.0) if jog.value == "open" \
-                else GripperOut(GripperMode.CLOSE, 0.0, 10.0)
-            return True, f"gripper {jog.value}"
+            g = st.open_gripper() if jog.value == "open" else GripperOut(GripperMode.CLOSE, 0.0, 10.0)
+            if st.index == 0:
+                self.jog_gripper = g
+            else:
+                st.jog_gripper = g
+            return True, f"{who}gripper {jog.value}"
         if jog.action is JogAction.VALVE:
-            self.jog_valve = jog.value == "on"
-            return True, f"valve {jog.value}"
+            if st.index == 0:
+                self.jog_valve = jog.value == "on"
+            else:
+                st.jog_valve = jog.value == "on"
+            return True, f"{who}valve {jog.value}"
         if jog.axis not in _JOG_AXES:
             return False, f"unknown jog axis {jog.axis!r}"
         if not math.isfinite(jog.delta) or abs(jog.delta) > _MAX_JOG_MM:
             return False, f"jog step must be within ±{_MAX_JOG_MM:g}"
-        if inp.robot.health is not Health.OK:
-            return False, "robot position unknown (not connected)"
-        target = [inp.robot.x, inp.robot.y, inp.robot.z, inp.robot.r]
+        rb = st.robot_in(inp)
+        if rb.health is not Health.OK:
+            return False, f"{who}robot position unknown (not connected)"
+        target = [rb.x, rb.y, rb.z, rb.r]
         target[_JOG_AXES[jog.axis]] += jog.delta
-        return self._jog_move(cmd, RobotCommand(RobotOp.MOVE, self.seq + 1, *target, speed_pct=10.0, straight=True),
-                              now, robot)
+        return self._jog_move(cmd, RobotCommand(RobotOp.MOVE, st.seq + 1, *target, speed_pct=10.0, straight=True),
+                              now, robot, st)
 
-    def _jog_move(self, cmd: Command, move: RobotCommand, now: int, robot: list[RobotCommand]) -> Verdict:
-        self.seq = move.seq
-        robot.append(move)
-        self.pending_jogs.append(PendingJog(move.seq, cmd.seq, now + JOG_ANSWER_NS))
+    def _jog_move(self, cmd: Command, move: RobotCommand, now: int, robot: list[RobotCommand],
+                  st: Station | None = None) -> Verdict:
+        st = st or self.stations[0]
+        st.seq = move.seq
+        self._robot_out(st, robot).append(move)
+        self.pending_jogs.append(PendingJog(move.seq, cmd.seq, now + JOG_ANSWER_NS, st.index))
         return None, ""
 
     def _settle_jogs(self, inp: InputImage, now: int, events: list[Event]) -> None:
         """Answer the jog moves the robot driver has sent (acked_seq) or will not run (refusals)."""
-        r = inp.robot
-        why_not = dict(r.refusals)
         left = []
         for p in self.pending_jogs:
-            why = why_not.get(p.robot_seq)
+            r = self.stations[p.robot].robot_in(inp) if p.robot < len(self.stations) else inp.robot
+            why = dict(r.refusals).get(p.robot_seq)
             if why is not None:  # before acked_seq: a later move's ack says nothing about this one
                 self._answer(CommandKind.JOG, p.cmd_seq, False, f"robot refused the move: {why}", events)
             elif r.acked_seq >= p.robot_seq:
@@ -627,7 +663,7 @@ class Controller:
             elif state is CellState.RUN or state is CellState.FAULT or st.fault is not None:
                 tools.append((st.open_gripper(), False))
             else:
-                tools.append((GripperOut(GripperMode.IDLE, st.max_opening_mm, 0.0), False))
+                tools.append((st.jog_gripper, st.jog_valve))
         if self.stations[0].fault is not None and state is CellState.RUN:
             gripper, valve = self.stations[0].open_gripper(), False
         last = self._last_out

@@ -37,7 +37,8 @@ class Station:
     fault: StationFault | None = None
     picks_ok: int = 0
     picks_failed: int = 0
-    halted: bool = False  # its robot was sent HALT for its fault (once)
+    jog_gripper: GripperOut = GripperOut(GripperMode.IDLE, 130.0, 0.0)  # what jogging set (not the first's)
+    jog_valve: bool = False
     last_outcomes: list[PickOutcome] = field(default_factory=list)
 
     def view(self, inp: InputImage) -> InputImage:

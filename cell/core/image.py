@@ -168,6 +168,7 @@ class JogRequest:
     axis: str = ""  # MOVE: one of JOG_AXES
     delta: float = 0.0  # MOVE: relative to the measured position
     value: str = ""  # BELT, GRIPPER, VALVE: one of JOG_VALUES[action]
+    robot: int = 0  # MOVE, GRIPPER, VALVE: which robot along the line (0 = the first)
 
 
 @dataclass(frozen=True, slots=True)

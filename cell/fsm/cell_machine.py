@@ -67,6 +67,7 @@ _TRANSITIONS = [
     ("next_step", CellState.CALIBRATE_1, CellState.CALIBRATE_2),
     ("next_step", CellState.CALIBRATE_2, CellState.CALIBRATE_3),
     ("next_step", CellState.CALIBRATE_3, CellState.IDLE),
+    ("next_robot", CellState.CALIBRATE_3, CellState.CALIBRATE_2),  # a line's next robot touches the board
     ("abort", [CellState.CALIBRATE_1, CellState.CALIBRATE_2, CellState.CALIBRATE_3], CellState.IDLE),
     ("reset", CellState.FAULT, CellState.IDLE),
 ]

@@ -245,7 +245,18 @@ def jog_command(args: Mapping[str, Any], seq: int = 0, limits: JogLimits = JogLi
     place a jog is checked field by field."""
     keys = set(args)
     usage = ("jog takes one of: {axis: x|y|z|r, delta: <mm or degrees>}, "
-             "{belt: forward|reverse|stop}, {gripper: open|close}, {valve: on|off}, {home: true}")
+             "{belt: forward|reverse|stop}, {gripper: open|close}, {valve: on|off}, {home: true}; "
+             "a robot's move, gripper or valve also takes {robot: N} (1 = the first along the line)")
+    robot = 0
+    if "robot" in keys and keys != {"robot"}:
+        n = args["robot"]
+        if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= 8:
+            raise _bad(req_id, "jog robot must be the robot's number along the line, 1..8")
+        robot = n - 1
+        keys = keys - {"robot"}
+        if keys & {"belt", "home"}:
+            raise _bad(req_id, "jog robot goes with a move, the gripper or the valve (the belt is the line's; "
+                               "home is the first robot's)")
     if keys == {"axis", "delta"}:
         axis, delta = args["axis"], args["delta"]
         if axis not in JOG_AXES:
@@ -256,7 +267,8 @@ def jog_command(args: Mapping[str, Any], seq: int = 0, limits: JogLimits = JogLi
         if delta == 0 or abs(delta) > limit:
             raise _bad(req_id, f"jog delta on {axis} must be non-zero and at most {limit:g}{unit} "
                                "per step; jog several times for longer moves")
-        return Command(CommandKind.JOG, "", seq, JogRequest(JogAction.MOVE, axis=axis, delta=float(delta)))
+        return Command(CommandKind.JOG, "", seq, JogRequest(JogAction.MOVE, axis=axis, delta=float(delta),
+                                                            robot=robot))
     for action, choices in JOG_VALUES.items():
         key = action.value
         if keys == {key}:
@@ -265,7 +277,7 @@ def jog_command(args: Mapping[str, Any], seq: int = 0, limits: JogLimits = JogLi
                 value = "on" if value else "off"
             if value not in choices:
                 raise _bad(req_id, f"jog {key} must be one of {', '.join(choices)}")
-            return Command(CommandKind.JOG, "", seq, JogRequest(action, value=value))
+            return Command(CommandKind.JOG, "", seq, JogRequest(action, value=value, robot=robot))
     if keys == {"home"}:
         if args["home"] is not True:
             raise _bad(req_id, "jog home takes {home: true}")
@@ -948,7 +960,14 @@ class RuntimeHandler:
             if f.get("step") == 1:
                 cal = {"step": 1, "captures": 0, "upstream": {}, "downstream": {}, "result": None}
             else:
+                if "who" in f and cal.get("robot") not in (None, f["who"]):  # a line's next robot begins
+                    cal["robots_done"] = [*cal.get("robots_done", ()), {
+                        "name": cal["robot"], "upstream": cal.get("upstream", {}),
+                        "downstream": cal.get("downstream", {})}]
+                    cal["upstream"], cal["downstream"] = {}, {}
                 cal["step"] = f.get("step")
+            if "who" in f:
+                cal["robot"] = f["who"]
         elif name == "calib.capture":
             cal["captures"] = f.get("n", 0)
         elif name == "calib.touch":
@@ -962,6 +981,11 @@ class RuntimeHandler:
             cal["result"] = {"e0": f.get("e0"), "e1": f.get("e1"), "e2": f.get("e2"),
                              "upstream": [pt(p) for p in f.get("upstream", ())],
                              "downstream": [pt(p) for p in f.get("downstream", ())]}
+            if f.get("robots"):  # a line of robots: each one's touches, upstream first
+                cal["result"]["robots"] = [
+                    {"name": r["name"], "e0": f.get("e0"), "e1": r["e1"], "e2": r["e2"],
+                     "upstream": [pt(p) for p in r["upstream"]], "downstream": [pt(p) for p in r["downstream"]]}
+                    for r in (dict(x) for x in f["robots"])]
         elif name == "calib.aborted":
             cal["step"] = "aborted"
         self.calibration = cal

@@ -154,6 +154,24 @@ class BeltFrame:
         )
 
 
+def on_the_line(own: BeltFrame, line: BeltFrame) -> BeltFrame:
+    """A robot's frame that takes the line's belt coordinates (the first robot's θ and Ke).
+
+    Each robot's touch solve has its own estimate of the belt direction θ and of Ke; the
+    target table holds one set of belt coordinates, the first robot's.  A point at line
+    coordinates (bx, by) — seen at the camera (bx ≈ 0 then) and carried u ≈ bx since — is at
+    bx' = a·(bx − u) + b·by + ρ·u ≈ ρ·bx + b·by, by' ≈ a·by in the robot's own coordinates
+    (δ = θ' − θ, a = cos δ, b = sin δ, ρ = Ke'/Ke); the robot's T_B^R takes those.  Left out:
+    the object's place in the camera's view (±250 mm) times b and ρ − a, a few tenths of a mm."""
+    if own is line:
+        return own
+    d = own.theta - line.theta
+    rho = own.Ke / line.Ke
+    A = np.eye(4)
+    A[0, 0], A[0, 1], A[1, 1] = rho, math.sin(d), math.cos(d)
+    return BeltFrame(T_BR=np.asarray(own.T_BR, dtype=float) @ A, theta=line.theta, Ke=line.Ke, L1=own.L1, L2=own.L2)
+
+
 MARKER1_BOARD = (-10.0, -10.0)  # marker 1 centre in the board frame (hardware.md)
 
 

@@ -16,7 +16,7 @@ from cell.core.image import Event, InputImage, PlanOffer
 from cell.kin.fromconfig import workspace_from
 from cell.track.movetime import TrapezoidMoveTime
 from cell.track.params import (
-                               BeltFrame, RecipeView, ToolGeometry, TrackParams, window_from_frame,
+                               BeltFrame, RecipeView, ToolGeometry, TrackParams, on_the_line, window_from_frame,
                                )
 from cell.track.reach import FastWorkspace
 from cell.track.frame import BeltMap
@@ -100,7 +100,7 @@ class TrackingPlanner:
                 pol = self.tracking.policy
             else:
                 rcfg = place.robot
-                pol = make_policy(policy, params, self.tracking.book, BeltMap(frame),
+                pol = make_policy(policy, params, self.tracking.book, BeltMap(on_the_line(frame, frames[0])),
                                   tools=tools or ToolGeometry.from_config(place.tools),
                                   move_time=TrapezoidMoveTime(rcfg.max_speed_mm_s, rcfg.max_accel_mm_s2),
                                   in_workspace=FastWorkspace(workspace_from(rcfg)))

@@ -117,3 +117,72 @@ def test_a_robot_that_goes_stale_stops_alone_and_the_line_faults_when_every_robo
 def test_a_line_needs_a_planner_for_every_robot(cfg) -> None:
     with pytest.raises(ValueError, match="2 robots along the line"):
         Controller(replicate(cfg, 2), FakePlanner(), calibrated=True)
+
+
+def _at(inp: InputImage, k: int, x: float, y: float, z: float, count: float) -> InputImage:
+    """Robot k (0 = the first) stands at (x, y, z); the encoder reads count."""
+    enc = replace(inp.encoder, count=count)
+    if k == 0:
+        return replace(inp, robot=replace(inp.robot, x=x, y=y, z=z), encoder=enc)
+    st = list(inp.stations)
+    st[k - 1] = replace(st[k - 1], robot=replace(st[k - 1].robot, x=x, y=y, z=z))
+    return replace(inp, stations=tuple(st), encoder=enc)
+
+
+def test_calibration_steps_2_and_3_are_done_by_each_robot_in_turn(cfg) -> None:
+    from cell.core.image import Command, CommandKind
+
+    ctl, _ = line(cfg)
+    t = [0]
+
+    def send(arg: str, k: int = 0, xyz=(0.0, 0.0, -960.0), count: float = 0.0):  # noqa: ANN001, ANN202
+        t[0] += 2_000_000
+        inp = _at(line_inputs(t[0], commands=(Command(CommandKind.CALIBRATE, arg),)), k, *xyz, count)
+        return ctl.step(inp, t[0])
+
+    send("begin")
+    send("capture", count=100.0)
+    send("next", count=100.0)  # E0
+    for n in (1, 2, 3, 4):
+        send(f"touch:{n}", 0, (10.0 * n, 0.0, -960.0), 4000.0)
+    send("next", 0, count=4000.0)
+    send("touch:1", 0, (10.0, -700.0, -960.0), 8000.0)
+    out = send("next", 0, count=8000.0)
+    assert ctl.cell.current is CellState.CALIBRATE_2  # robot 2's turn: back to step 2
+    step = [e.as_dict() for e in out.events if e.name == "calib.step"]
+    assert step == [{"step": 2, "who": "r2"}]
+    for n in (1, 2, 3, 4):
+        out = send(f"touch:{n}", 1, (100.0 * n, 5.0, -955.0), 12000.0)
+        touch = [e.as_dict() for e in out.events if e.name == "calib.touch"][0]
+        assert touch["who"] == "r2" and touch["robot"] == (100.0 * n, 5.0, -955.0)  # robot 2's position
+    send("next", 1, count=12000.0)
+    send("touch:1", 1, (100.0, -690.0, -955.0), 16000.0)
+    out = send("next", 1, count=16000.0)
+    assert ctl.cell.current is CellState.IDLE
+    (done,) = [e.as_dict() for e in out.events if e.name == "calib.touches"]
+    assert done["e0"] == 100.0 and done["e1"] == 4000.0 and done["upstream"][0] == (10.0, 0.0, -960.0)
+    r1, r2 = (dict(r) for r in done["robots"])
+    assert (r1["name"], r1["e1"], r1["e2"]) == ("r1", 4000.0, 8000.0)
+    assert (r2["name"], r2["e1"], r2["e2"]) == ("r2", 12000.0, 16000.0)
+    assert r2["upstream"][3] == (400.0, 5.0, -955.0) and r2["downstream"] == ((100.0, -690.0, -955.0),)
+
+
+def test_jogging_the_second_robot_moves_it_alone(cfg) -> None:
+    from cell.core.image import Command, CommandKind, JogAction, JogRequest
+
+    ctl, _ = line(cfg)
+    jog = Command(CommandKind.JOG, seq=7, jog=JogRequest(JogAction.MOVE, axis="z", delta=-5.0, robot=1))
+    out = ctl.step(line_inputs(0, commands=(jog,)), 0)
+    assert not out.robot
+    (move,) = out.stations[0].robot
+    assert move.op is RobotOp.MOVE and move.z == pytest.approx(-795.0) and move.seq == 1
+    inp = line_inputs(2_000_000)
+    acked = replace(inp.stations[0], robot=replace(inp.stations[0].robot, acked_seq=1))
+    out = ctl.step(replace(inp, stations=(acked,)), 2_000_000)
+    assert [e.as_dict()["seq"] for e in out.events if e.name == "command.accepted"] == [7]
+    grip = Command(CommandKind.JOG, seq=8, jog=JogRequest(JogAction.GRIPPER, value="close", robot=1))
+    out = ctl.step(line_inputs(4_000_000, commands=(grip,)), 4_000_000)
+    assert out.stations[0].gripper.mode.value == "close" and out.gripper.mode.value != "close"
+    bad = Command(CommandKind.JOG, seq=9, jog=JogRequest(JogAction.MOVE, axis="x", delta=1.0, robot=5))
+    out = ctl.step(line_inputs(6_000_000, commands=(bad,)), 6_000_000)
+    assert "there is no robot 6" in [e.as_dict() for e in out.events if e.name == "jog.refused"][0]["reason"]
