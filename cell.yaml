@@ -92,6 +92,12 @@ bins:                        # the reference cell's four bins
   - {name: paper,       at: [-236, -310, -810]}
   - {name: residual,    at: [-131, -485, -810]}
 
+# robots:                    # several robots along this belt (README "Several robots along one belt")
+#   degraded: true           # one robot stopped: the others sort on (false: the line stops)
+#   line:
+#     - {name: r1}           # the sections above and the first robot/gripper/vacuum/safety device
+#     - {name: r2, offset_mm: 1200, devices: {robot: robot2, gripper: gripper2, vacuum: vacuum2, safety: safety2}}
+
 vision:
   detector: classical        # classical | onnx
   model: ""                  # ONNX file when detector is onnx

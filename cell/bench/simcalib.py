@@ -187,27 +187,42 @@ def _cmd(args: Any) -> int:
     from cell.config.loader import load_config
 
     sc = load_scenario(args.scenario)
+    cfg = load_config(args.config)
+    if args.robots is not None:
+        from cell.config.robots import replicate
+
+        cfg = replicate(cfg, args.robots, args.spacing_mm)
+    offsets, names = tuple(p.offset_mm for p in cfg.robots), tuple(p.name for p in cfg.robots)
     r = run_sim_calibration(sc, args.seed, downstream_touches=args.downstream_touches, noise=args.noise,
-                            method=args.method)
-    res = r.calib.result
-    err = chain_error(r.calib, sc)
-    out = {"scenario": sc.name, "seed": args.seed, "method": res.method, "images": r.images_used,
-           "camera_rms_px": r.camera_rms_px, "theta_deg": math.degrees(res.theta), "Ke": res.Ke, "L1": res.L1,
-           "L2": res.L2, "touch_residuals_mm": {x.name: x.norm_mm for x in res.residuals},
-           "warnings": list(res.warnings), "chain_vs_truth": err}
+                            method=args.method, robot_offsets=offsets, names=names)
+    robots = []
+    for k, (res, name, off) in enumerate(zip(r.calib.results(), names, offsets)):
+        robots.append({"robot": name, "offset_mm": off, "method": res.method, "theta_deg": math.degrees(res.theta),
+                       "Ke": res.Ke, "L1": res.L1, "L2": res.L2,
+                       "touch_residuals_mm": {x.name: x.norm_mm for x in res.residuals},
+                       "warnings": list(res.warnings), "chain_vs_truth": chain_error(r.calib, sc, robot=k, offset_mm=off)})
+    out = {"scenario": sc.name, "seed": args.seed, "images": r.images_used, "camera_rms_px": r.camera_rms_px,
+           **{k: v for k, v in robots[0].items() if k not in ("robot", "offset_mm")}}
+    if len(robots) > 1:
+        out["robots"] = robots
     if args.write:
-        cfg = load_config(args.config)
+        if len(robots) > 1:
+            r.calib.inputs["robot_offsets_mm"] = list(offsets)
         out["written"] = str(write_calibration(cfg.paths.calibration, r.calib))
     if args.json:
         print(json.dumps(out))
         return 0
-    print(f"HECE-IC in the simulator: {sc.name}, seed {args.seed}, method {res.method}")
+    print(f"HECE-IC in the simulator: {sc.name}, seed {args.seed}, method {robots[0]['method']}")
     print(f"  camera: {r.images_used} images, reprojection {r.camera_rms_px:.3f} px")
-    print(f"  theta {math.degrees(res.theta):.4f}°  Ke {res.Ke:.6f} mm/count  L1 {res.L1:.2f} mm  L2 {res.L2:.2f} mm")
-    for x in res.residuals:
-        print(f"  {x.name:<22} residual {x.norm_mm:.3f} mm")
-    print(f"  chain vs truth over the pick window ({err['points']} points): mean {err['mean_mm']:.3f} mm, "
-          f"p95 {err['p95_mm']:.3f} mm, max {err['max_mm']:.3f} mm")
+    for d in robots:
+        if len(robots) > 1:
+            print(f"  robot {d['robot']} (+{d['offset_mm']:g} mm along the belt):")
+        print(f"  theta {d['theta_deg']:.4f}°  Ke {d['Ke']:.6f} mm/count  L1 {d['L1']:.2f} mm  L2 {d['L2']:.2f} mm")
+        for name, mm in d["touch_residuals_mm"].items():
+            print(f"  {name:<22} residual {mm:.3f} mm")
+        err = d["chain_vs_truth"]
+        print(f"  chain vs truth over the pick window ({err['points']} points): mean {err['mean_mm']:.3f} mm, "
+              f"p95 {err['p95_mm']:.3f} mm, max {err['max_mm']:.3f} mm")
     if args.write:
         print(f"  written: {out['written']}")
     return 0
@@ -223,5 +238,9 @@ def register(sub: Any) -> None:
     p.add_argument("--downstream-touches", type=int, choices=(1, 4), default=1)
     p.add_argument("--noise", default=None, help="touch noise level (paper Table II), default the scenario's")
     p.add_argument("--write", action="store_true", help="write the calibration file of cell.yaml")
+    p.add_argument("--robots", type=int, default=None, metavar="N",
+                   help="N robots along the belt (copies of the configured one, --spacing-mm apart; default the "
+                        "configuration's robots): each touches the board at its own lines")
+    p.add_argument("--spacing-mm", type=float, default=1200.0, help="distance between neighbouring robots (mm)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd)
