@@ -138,6 +138,17 @@ def format_status(s: Mapping[str, Any]) -> str:
             health = str(d.get("health", "?"))
             err = f"  error: {d['error']}" if d.get("error") else ""
             lines.append(f"  {name:<9} {health:<8} {_fmt_items(shown)}{err}".rstrip())
+    robots = s.get("robots")
+    if isinstance(robots, list) and len(robots) > 1:  # a line of robots: each one's own state
+        lines.append("robots:")
+        for r in robots:
+            if isinstance(r, Mapping):
+                f = r.get("fault")
+                state = "sorting" if not isinstance(f, Mapping) else \
+                    f"STOPPED: {f.get('reason')}: {f.get('detail')} — {f.get('advice')}"
+                pos = " ".join(f"{v:.1f}" for v in r.get("position") or ())
+                lines.append(f"  {r.get('name', '?'):<4} pick {r.get('pick', '?'):<9} ok {r.get('picks_ok', 0)} "
+                             f"failed {r.get('picks_failed', 0)}  at [{pos}]  {state}")
     targets = s.get("targets")
     if isinstance(targets, list):
         lines.append(f"targets: {len(targets)}")
@@ -152,7 +163,7 @@ def format_status(s: Mapping[str, Any]) -> str:
     if isinstance(st, Mapping):
         lines.append(f"statistics: OFF — {st.get('error') or 'the database is unusable'}" if st.get("on") is False
                      else f"statistics: on  {_fmt_items(st, skip=('on',))}")
-    known = {"state", "fault", "scan", "devices", "targets", "last_picks", "statistics"}
+    known = {"state", "fault", "scan", "devices", "targets", "last_picks", "statistics", "robots"}
     for k, v in s.items():
         if k not in known and v is not None:
             lines.append(f"{k}: {_fmt_entry(v)}")
