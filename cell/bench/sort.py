@@ -188,6 +188,19 @@ def compare_policies(cfg: Config, scenario_name: str, **kw: Any) -> dict[str, An
     return {**runs, "ratio": runs["intercept"]["successful"] / base if base else None}
 
 
+def _print_pair(d: dict[str, Any], as_json: bool, a: str, b: str, title: str, base: str) -> None:
+    """Two runs on the same scenario, seed and calibration (``b`` printed first when it is the
+    line's baseline), and the ratio of their successful picks."""
+    if as_json:
+        print(dumps(d, default=float))
+        return
+    for key in ((b, a) if a == "line" else (a, b)):
+        _print(d[key])
+    ratio = f"n/a ({base} sorted nothing)" if d["ratio"] is None else f"{d['ratio']:.2f}x"
+    print(f"{title} successful picks: {ratio} ({d[a]['successful']} / {d[b]['successful']}, same scenario, seed "
+          "and calibration)")
+
+
 def _parse_fault(text: str, cfg: Config) -> Any:
     from cell.bench.lockstep import RobotFault
 
@@ -240,14 +253,7 @@ def main(args: argparse.Namespace) -> int:
                   file=sys.stderr)
             return 2
         d = compare_robots(cfg, args.scenario, faults=faults, policy=args.policy, **kw)
-        if args.json:
-            print(dumps(d, default=float))
-        else:
-            _print(d["one_robot"])
-            _print(d["line"])
-            ratio = "n/a (one robot sorted nothing)" if d["ratio"] is None else f"{d['ratio']:.2f}x"
-            print(f"{len(cfg.robots)} robots / 1 robot successful picks: {ratio} ({d['line']['successful']} / "
-                  f"{d['one_robot']['successful']}, same scenario, seed and calibration)")
+        _print_pair(d, args.json, "line", "one_robot", f"{len(cfg.robots)} robots / 1 robot", "one robot")
         return 0
     if faults:
         print("cell bench sort: --fault needs a line of robots (--robots N or a robots: section)", file=sys.stderr)
@@ -258,14 +264,7 @@ def main(args: argparse.Namespace) -> int:
                   file=sys.stderr)
             return 2
         d = compare_policies(cfg, args.scenario, **kw)
-        if args.json:
-            print(dumps(d, default=float))
-        else:
-            _print(d["intercept"])
-            _print(d["baseline"])
-            ratio = "n/a (the baseline sorted nothing)" if d["ratio"] is None else f"{d['ratio']:.2f}x"
-            print(f"intercept / baseline successful picks: {ratio} "
-                  f"({d['intercept']['successful']} / {d['baseline']['successful']}, same scenario, seed and calibration)")
+        _print_pair(d, args.json, "intercept", "baseline", "intercept / baseline", "the baseline")
         return 0
     if args.truth_out and not _writable_folder(args.truth_out):
         # checked before the run: the file is written after minutes of simulation

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from cell.config.loader import CameraSpec, Config, Recipe, RobotSpec
-from cell.control.station import Station, StationFault, estop, guard_open, station_problem
+from cell.control.station import Station, StationFault, estop, guard_open, station_problem, unhealthy
 from cell.fsm.cell_machine import CellMachine, CellState, FaultReason
 from cell.fsm.pick_machine import PickJob, PickMachine, PickOutcome, PickTuning, outcome_event
 from cell.core.image import (JOG_VALUES, Command, CommandKind, ConveyorOut, Event, GripperMode, GripperOut, Health,
@@ -296,17 +296,9 @@ class Controller:
             return FaultReason.DEVICE_ERROR, f"conveyor drive fault code {inp.conveyor.fault_code}"
         return None
 
-    def _line_unhealthy(self, inp: InputImage) -> tuple[FaultReason, str] | None:
-        for name in _LINE_DEVICES:
-            dev = getattr(inp, name)
-            if dev.health is Health.OK:
-                continue
-            err = getattr(dev, "error", "") or getattr(dev, "last_error", "")
-            if dev.health is Health.ERROR:
-                reason = FaultReason.ROBOT_ERROR if name == "robot" else FaultReason.DEVICE_ERROR
-                return reason, f"{name}: {err or 'reports an error'}"
-            return FaultReason.DEVICE_LOST, f"{name} is {dev.health.name.lower()}" + (f" ({err})" if err else "")
-        return None
+    @staticmethod
+    def _line_unhealthy(inp: InputImage) -> tuple[FaultReason, str] | None:
+        return unhealthy(inp, names=_LINE_DEVICES)
 
     def _fault_cause_gone(self, inp: InputImage) -> bool:
         f = self.cell.fault

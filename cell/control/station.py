@@ -72,9 +72,11 @@ def guard_open(s: StationIn | InputImage) -> bool:
     return not s.safety.guard_closed and s.safety.health is Health.OK
 
 
-def unhealthy(s: StationIn | InputImage, prefix: str = "") -> tuple[FaultReason, str] | None:
-    """This robot's devices: the first that is not OK, as a fault reason and a text."""
-    for name in STATION_DEVICES:
+def unhealthy(s: StationIn | InputImage, prefix: str = "", names: tuple[str, ...] = STATION_DEVICES
+              ) -> tuple[FaultReason, str] | None:
+    """The devices ``names`` of ``s`` (by default this robot's): the first that is not OK, as a
+    fault reason and a text."""
+    for name in names:
         dev = getattr(s, name)
         if dev.health is Health.OK:
             continue
