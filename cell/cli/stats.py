@@ -75,6 +75,11 @@ def format_summary(s: st.Summary) -> str:
     for c in s.categories:
         lines.append(f"{c.category:<16}{c.detected:>7}{c.attempted:>7}{c.succeeded:>7}"
                      f"{_pct(c.omega):>10}{_pct(c.success_rate):>10}")
+    if s.by_robot:  # a line of robots
+        lines += ["", f"{'robot':<16}{'tried':>7}{'G':>7}{'G/tried':>10}{'stops':>7}"]
+        for name, r in s.by_robot.items():
+            rate = r["succeeded"] / r["attempted"] if r["attempted"] else None
+            lines.append(f"{name:<16}{r['attempted']:>7}{r['succeeded']:>7}{_pct(rate):>10}{r['stops']:>7}")
     if s.reasons:
         lines += ["", "failures"]
         lines += [f"  {n:>6}  {why}" for why, n in s.reasons.items()]

@@ -19,7 +19,7 @@ import queue
 import sqlite3
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, TypeVar
 
@@ -43,7 +43,8 @@ CREATE TABLE IF NOT EXISTS picks (
     x REAL, y REAL, z REAL,         -- intercept / grasp point, robot frame (mm)
     {", ".join(f"{p}_ms REAL" for p in PHASES)},
     total_ms REAL,
-    policy TEXT
+    policy TEXT,
+    robot TEXT                      -- which robot along the line (NULL: a one-robot cell)
 );
 CREATE INDEX IF NOT EXISTS picks_t ON picks (t);
 CREATE TABLE IF NOT EXISTS targets (
@@ -58,10 +59,20 @@ CREATE TABLE IF NOT EXISTS targets (
     width_mm REAL, length_mm REAL
 );
 CREATE INDEX IF NOT EXISTS targets_t ON targets (t);
+CREATE TABLE IF NOT EXISTS robot_stops (
+    id INTEGER PRIMARY KEY,
+    t REAL NOT NULL,                -- wall time the robot stopped (or came back)
+    robot TEXT NOT NULL,
+    event TEXT NOT NULL,            -- stopped | back
+    reason TEXT, detail TEXT,
+    running TEXT                    -- the robots still sorting, comma separated
+);
 """
 
 PICK_COLUMNS = ("t", "t_start", "target_id", "category", "tool", "bin", "result", "reason",
-                "x", "y", "z", *(f"{p}_ms" for p in PHASES), "total_ms", "policy")
+                "x", "y", "z", *(f"{p}_ms" for p in PHASES), "total_ms", "policy", "robot")
+# columns added after schema 1 was first written: an older file gets them, empty (NULL)
+ADDED_PICK_COLUMNS = ("robot",)
 TARGET_COLUMNS = ("t", "t_first", "target_id", "label", "category", "confidence", "state",
                   "reason", "hits", "attempts", "width_mm", "length_mm")
 
@@ -95,6 +106,11 @@ def _check_file(conn: sqlite3.Connection, p: Path) -> None:
     why = ""
     for table, wanted in (("picks", PICK_COLUMNS), ("targets", TARGET_COLUMNS)):
         have = {r[1] for r in conn.execute(f"PRAGMA table_info({table})")}
+        if table == "picks" and have:
+            for col in ADDED_PICK_COLUMNS:
+                if col not in have:
+                    conn.execute(f"ALTER TABLE picks ADD COLUMN {col} TEXT")
+                    have.add(col)
         missing = [c for c in wanted if c not in have]
         if have and missing:
             why = why or f"its {table} table has no column {missing[0]}"
@@ -180,12 +196,12 @@ class StatsDB:
                     tool: str = "", bin: str = "", target_id: int | None = None,
                     xyz: Iterable[float] = (math.nan, math.nan, math.nan),
                     phases_ms: Mapping[str, float] | None = None, t_start: float | None = None,
-                    policy: str | None = None) -> int:
+                    policy: str | None = None, robot: str | None = None) -> int:
         ph = dict(phases_ms or {})
         x, y, z = (None if v is None or not math.isfinite(v) else float(v) for v in xyz)
         total = (t - t_start) * 1e3 if t_start is not None else (sum(ph.values()) or None)
         row = (t, t_start, target_id, category, tool, bin, result, reason, x, y, z,
-               *(ph.get(p) for p in PHASES), total, self.policy if policy is None else policy)
+               *(ph.get(p) for p in PHASES), total, self.policy if policy is None else policy, robot)
         with self.conn:  # one transaction per pick
             self.conn.execute("BEGIN")
             cur = self.conn.execute(
@@ -209,7 +225,7 @@ class StatsDB:
         return int(cur.lastrowid)
 
     def write_event(self, event: Any) -> bool:
-        """Store a ``pick.done`` or ``target.gone`` event; other events are ignored."""
+        """Store a ``pick.done``, ``target.gone``, ``robot.stopped`` or ``robot.back`` event; others are ignored."""
         name, f = _fields(event)
         if name == "pick.done":
             t_end = f.get("t_end_ns")
@@ -227,7 +243,17 @@ class StatsDB:
                 tool=str(f.get("tool", "")), bin=str(f.get("bin", "")),
                 target_id=f.get("target", f.get("target_id")),
                 xyz=f.get("grasp_xyz", f.get("xyz", (math.nan,) * 3)), phases_ms=ph,
-                policy=f.get("policy"))
+                policy=f.get("policy"), robot=f.get("robot"))
+            return True
+        if name in ("robot.stopped", "robot.back"):
+            t = f["t_wall"] if "t_wall" in f else time.time()
+            running = f.get("running")
+            with self.conn:
+                self.conn.execute("BEGIN")
+                self.conn.execute("INSERT INTO robot_stops (t, robot, event, reason, detail, running) "
+                                  "VALUES (?, ?, ?, ?, ?, ?)",
+                                  (t, str(f.get("robot", "")), name.split(".")[1], f.get("reason"), f.get("detail"),
+                                   None if running is None else ",".join(map(str, running))))
             return True
         if name == "target.gone":
             t_gone = f.get("t_gone_ns")
@@ -301,7 +327,7 @@ class StatsWriter:
     def on_event(self, event: Any) -> None:
         """Event-sink handler: submits the events the statistics keep, drops the others."""
         name = event.get("name") if isinstance(event, Mapping) else getattr(event, "name", "")
-        if name in ("pick.done", "target.gone"):
+        if name in ("pick.done", "target.gone", "robot.stopped", "robot.back"):
             self.submit(event)
 
     def flush(self, timeout: float = 10.0) -> bool:
@@ -387,6 +413,8 @@ class Summary:
     results: dict[str, int]
     reasons: dict[str, int]  # failure reasons (result: reason), most frequent first
     mean_phase_ms: dict[str, float]
+    # a line of robots: each robot's attempts and successes, and its stops in the period
+    by_robot: dict[str, dict[str, int]] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -400,6 +428,7 @@ class Summary:
                             for c in self.categories},
             "results": self.results, "failure_reasons": self.reasons,
             "mean_phase_ms": self.mean_phase_ms,
+            **({"by_robot": self.by_robot} if self.by_robot else {}),
         }
 
 
@@ -460,11 +489,20 @@ def summarize(conn: sqlite3.Connection, since: float | None = None,
         f"SELECT {', '.join(f'AVG({p}_ms)' for p in PHASES)}, AVG(total_ms) FROM picks{w}",
         a).fetchone()
     mean_phase = {p: round(v, 1) for p, v in zip((*PHASES, "total"), means) if v is not None}
+    by_robot: dict[str, dict[str, int]] = {}
+    w3 = (w + " AND " if w else " WHERE ") + "robot IS NOT NULL"
+    for robot, tried, good in conn.execute(
+            f"SELECT robot, COUNT(*), SUM(result = 'ok') FROM picks{w3} GROUP BY robot ORDER BY robot", a):
+        by_robot[robot] = {"attempted": int(tried), "succeeded": int(good or 0), "stops": 0}
+    for robot, stops in conn.execute(
+            f"SELECT robot, COUNT(*) FROM robot_stops{w + (' AND ' if w else ' WHERE ')}event = 'stopped' "
+            "GROUP BY robot", a):
+        by_robot.setdefault(robot, {"attempted": 0, "succeeded": 0, "stops": 0})["stops"] = int(stops)
     return Summary(
         since=since, until=until, hours=hours, detected=n, attempted=tries, succeeded=g,
         omega_bar=_ratio(g, n), success_rate=_ratio(g, tries),
         eta_per_hour=(g / hours) if hours > 0 else None, categories=categories,
-        results=results, reasons=reasons, mean_phase_ms=mean_phase)
+        results=results, reasons=reasons, mean_phase_ms=mean_phase, by_robot=by_robot)
 
 
 def pick_rows(conn: sqlite3.Connection, since: float | None = None,

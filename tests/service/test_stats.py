@@ -203,3 +203,35 @@ def test_cli_report_png_and_html(tmp_path):
     text = page.read_text()
     assert text.count("<svg") == 3 and "plastic" in text  # the charts inline, as SVG
     assert cell_main(["report", "--db", str(tmp_path / "s.db"), "--out", "x.pdf"]) == 2
+
+
+def test_a_line_of_robots_is_counted_per_robot_with_its_stops(tmp_path) -> None:  # noqa: ANN001
+    from cell.core.image import Event
+    from cell.service.stats import StatsDB
+
+    db = StatsDB(tmp_path / "s.db")
+    for robot, result in (("r1", "ok"), ("r1", "empty_grasp"), ("r2", "ok")):
+        db.write_event(Event("pick.done", (("target", 1), ("category", "carton"), ("result", result),
+                                           ("t_wall", 100.0), ("robot", robot))))
+    db.write_event(Event("robot.stopped", (("robot", "r2"), ("reason", "estop"), ("detail", "pressed"),
+                                           ("running", ("r1",)), ("t_wall", 101.0))))
+    s = db.summary()
+    assert s.by_robot == {"r1": {"attempted": 2, "succeeded": 1, "stops": 0},
+                          "r2": {"attempted": 1, "succeeded": 1, "stops": 1}}
+    assert db.conn.execute("SELECT robot, event, reason, running FROM robot_stops").fetchall() == [
+        ("r2", "stopped", "estop", "r1")]
+
+
+def test_a_statistics_file_written_before_robots_had_a_column_gets_it(tmp_path) -> None:  # noqa: ANN001
+    import sqlite3
+
+    from cell.service.stats import StatsDB
+
+    path = tmp_path / "old.db"
+    StatsDB(path).conn.close()
+    conn = sqlite3.connect(path)
+    conn.execute("ALTER TABLE picks DROP COLUMN robot")  # as the file of an older cell
+    conn.commit()
+    conn.close()
+    db = StatsDB(path)
+    assert "robot" in {r[1] for r in db.conn.execute("PRAGMA table_info(picks)")}
