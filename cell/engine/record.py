@@ -130,9 +130,11 @@ class ReplayResult:
 
 
 def replay(rec: Recording, step: Callable[[InputImage, int], OutputImage]) -> ReplayResult:
-    """Re-run ``step`` over the recorded inputs; compare outputs byte for byte (NaN-safe)."""
+    """Re-run ``step`` over the recorded inputs; compare outputs value for value, every float
+    to the bit (NaN-safe, -0.0 is not 0.0).  By their repr, not their pickles: two equal images
+    pickle differently when one shares an object the other holds twice (pickle's memo)."""
     for r in rec.records:
         out = step(r.input, r.now_ns)
-        if pickle.dumps(out, protocol=5) != pickle.dumps(r.output, protocol=5):
+        if out is not r.output and repr(out) != repr(r.output):
             return ReplayResult(len(rec.records), r.index, r.output, out, rec.torn_tail)
     return ReplayResult(len(rec.records), None, torn_tail=rec.torn_tail)

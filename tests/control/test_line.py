@@ -186,3 +186,33 @@ def test_jogging_the_second_robot_moves_it_alone(cfg) -> None:
     bad = Command(CommandKind.JOG, seq=9, jog=JogRequest(JogAction.MOVE, axis="x", delta=1.0, robot=5))
     out = ctl.step(line_inputs(6_000_000, commands=(bad,)), 6_000_000)
     assert "there is no robot 6" in [e.as_dict() for e in out.events if e.name == "jog.refused"][0]["reason"]
+
+
+def test_a_line_of_robots_sorting_in_lockstep_replays_identically(cfg, tmp_path) -> None:  # noqa: ANN001
+    """Two robots on the simulated dense belt for 28 s, every scan recorded; a fresh controller
+    stepped through the recorded inputs gives the same outputs, scan for scan."""
+    from cell.bench.lockstep import LockstepCell
+    from cell.bench.simcalib import run_sim_calibration
+    from cell.engine.record import Recorder, read_recording, replay
+    from cell.sim.scenario import load_scenario
+    from cell.track.planner import TrackingPlanner
+
+    lcfg = replicate(cfg, 2)
+    sc = load_scenario("dense")
+    cal = run_sim_calibration(sc, 101, robot_offsets=(0.0, 1200.0))
+    cell = LockstepCell(lcfg, sc, cal.calib)
+    rec = Recorder(tmp_path / "line.rec", {"config": cell.cfg, "calibration": cal.calib, "synthetic": False})
+    step = cell.ctl.step
+
+    def recording(inp: InputImage, now: int):  # noqa: ANN202
+        out = step(inp, now)
+        rec.add(now, inp, out)
+        return out
+
+    cell.ctl.step = recording  # type: ignore[method-assign]
+    cell.run(28.0)
+    rec.close()
+    assert cell.ctl.stations[1].picks_ok > 0  # the second robot sorted too
+    fresh = Controller(cell.cfg, TrackingPlanner(cell.cfg, cal.calib, deferred=True), calibrated=True)
+    got = replay(read_recording(tmp_path / "line.rec"), fresh.step)
+    assert got.first_difference is None and got.scans == cell.scans
