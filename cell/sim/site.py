@@ -49,7 +49,8 @@ class RobotSite:
         self.object_at = world.object_at
         self.object_xy = world.object_xy
         self.covered = world.covered
-        self.log_attempt = world.log_attempt
+        truth = world.truth
+        self.log_attempt = lambda att: truth.attempt(att, robot=index)  # which robot tried, in the truth log
         self.nudge = world.nudge
         self.destroy = world.destroy
 

@@ -39,8 +39,8 @@ class Truth:
                    "x_mm": round(obj.bx + travel, 3), "y_mm": round(obj.y, 3),
                    "yaw_deg": round(obj.yaw, 3), "base_z_mm": round(obj.base_z, 3)})
 
-    def attempt(self, att: Any) -> None:
-        rec = {"kind": "attempt"}
+    def attempt(self, att: Any, **extra: Any) -> None:
+        rec = {"kind": "attempt", **extra}
         for k, v in asdict(att).items():
             rec[k] = (None if isinstance(v, float) and math.isnan(v) else
                       round(v, 4) if isinstance(v, float) else v)

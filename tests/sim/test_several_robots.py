@@ -166,7 +166,7 @@ def test_c_robot_1_picks_into_its_own_bin_0():
     fate = [x for x in recs if x["kind"] == "fate"]
     assert len(fate) == 1 and fate[0]["fate"] == "binned" and fate[0]["bin"] == 0 and fate[0]["robot"] == 1
     assert [x["robot"] for x in recs if x["kind"] == "picked"] == [1]
-    assert [x["result"] for x in recs if x["kind"] == "attempt"] == ["held"]  # one grasp, robot 1's
+    assert [(x["result"], x["robot"]) for x in recs if x["kind"] == "attempt"] == [("held", 1)]  # robot 1's
     # robot 0's tool never touched it: its robot never moved, its fingers never closed
     assert not touched_by_0 and lp.robot.pose() == lp.robot.params.home
     assert lp.plant.read("gripper", "position") > 125.0 and lp.world.tool.held is None
