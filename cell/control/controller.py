@@ -96,6 +96,7 @@ class Controller:
                                          place.tools.max_opening_mm))
         self.several = len(self.stations) > 1
         self._proposer = 0  # the robot the next slack's planning is for first (round robin)
+        self._more_robot: list[list[RobotCommand]] = []  # this scan's commands to the second robot on
         cam = cfg.device(CameraSpec)
         self._frame_stale_ns = None if cam is None else int(cam.stale_ms * 1e6)
         self.belt = ConveyorOut()
@@ -160,7 +161,7 @@ class Controller:
         events: list[Event] = []
         robot: list[RobotCommand] = []
         if self.several:
-            self._more_robot: list[list[RobotCommand]] = [[] for _ in self.stations[1:]]
+            self._more_robot = [[] for _ in self.stations[1:]]
         if self.pending_jogs:
             self._settle_jogs(inp, now_ns, events)
         for cmd in inp.commands:
