@@ -299,6 +299,8 @@ class Controller:
 
     @staticmethod
     def _line_unhealthy(inp: InputImage) -> tuple[FaultReason, str] | None:
+        if inp.encoder.health is Health.OK and inp.conveyor.health is Health.OK:
+            return None
         return unhealthy(inp, names=_LINE_DEVICES)
 
     def _fault_cause_gone(self, inp: InputImage) -> bool:
@@ -406,8 +408,15 @@ class Controller:
         for st in self.stations:
             if st.fault is not None:
                 continue
-            view = st.view(inp)
             pick = st.pick
+            # the first robot reads the image as it is; another builds its view only when it
+            # may start a pick (an offer for it, or a planner that plans in the step) or runs one
+            offer = inp.plan
+            idle_deferred = not pick.busy and getattr(st.planner, "deferred", False) and \
+                (offer is None or offer.robot != st.index)
+            if st.index and idle_deferred:
+                continue
+            view = st.view(inp)
             if not pick.busy and not self.pause_requested:
                 job = st.planner.next_job(view, now)
                 if job is not None:

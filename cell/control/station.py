@@ -90,6 +90,11 @@ def unhealthy(s: StationIn | InputImage, prefix: str = "", names: tuple[str, ...
 
 def station_problem(s: StationIn | InputImage, prefix: str = "") -> tuple[FaultReason, str] | None:
     """Why this robot may not pick now (its zone's safety first), or None."""
+    sf = s.safety
+    ok = Health.OK
+    if sf.health is ok and not sf.estop and sf.guard_closed and s.robot.health is ok and s.gripper.health is ok \
+            and s.vacuum.health is ok:
+        return None  # every scan of a running line: the quick answer first
     if estop(s):
         return FaultReason.ESTOP, f"{prefix}emergency stop pressed"
     if guard_open(s):
