@@ -82,6 +82,17 @@ function showStatus(st) {
     tr.append(el("td", name), el("td", d.health, `h-${d.health}`), el("td", reading(name, d)));
     tb.append(tr);
   }
+  const robots = st.robots || [];  // a line of robots: each one's own pick, counts and state
+  $("#robots-box").hidden = robots.length < 2;
+  const rb = $("#robots tbody");
+  rb.textContent = "";
+  for (const r of robots.length > 1 ? robots : []) {
+    const tr = el("tr");
+    const state = r.fault ? `stopped: ${r.fault.reason} — ${r.fault.detail}` : "sorting";
+    tr.append(el("td", r.name), el("td", r.pick), el("td", `${r.picks_ok} / ${r.picks_failed}`),
+              el("td", state, r.fault ? "bad" : "good"));
+    rb.append(tr);
+  }
   const s = st.scan;
   $("#scan").textContent = `period ${s.period_ms} ms · ${s.cycles} scans · lateness p50 ${s.lateness_us.p50.toFixed(0)} `
     + `p99 ${s.lateness_us.p99.toFixed(0)} µs · scan p99 ${s.scan_us.p99.toFixed(0)} µs · overruns ${s.overruns}`;
