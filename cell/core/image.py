@@ -226,12 +226,6 @@ class InputImage:
     plan: PlanOffer | None = None  # made since the last scan (planning out of the scan)
     stations: tuple[StationIn, ...] = ()  # the second robot along the line and the ones after it
 
-    def station(self, k: int) -> StationIn:
-        """Robot ``k`` (0 = the first) and its devices, as one record."""
-        if k == 0:
-            return StationIn(self.robot, self.gripper, self.vacuum, self.safety)
-        return self.stations[k - 1]
-
 
 class RobotOp(enum.Enum):
     MOVE = "MA"  # absolute move

@@ -80,11 +80,13 @@ class TrackingPlanner:
                  early_s: float = 0.08, replan_s: float = 0.05, deferred: bool = False,
                  **param_overrides: Any) -> None:
         self.cfg = cfg
+        places = tuple(cfg.robots)
         frames = _frames(calibration)
-        places = tuple(getattr(cfg, "robots", ()))[:len(frames)] or (None,)
-        if len(frames) < len(places) or len(places) < len(getattr(cfg, "robots", ())):
-            raise ValueError(f"the calibration has {len(frames)} robot(s), the configuration "
-                             f"{len(getattr(cfg, 'robots', ()))}: calibrate every robot along the line")
+        # a line needs every robot's frame; a one-robot cell uses the first (a line's first robot alone)
+        if len(frames) < len(places):
+            raise ValueError(f"the calibration has {len(frames)} robot(s), the configuration {len(places)}: "
+                             "calibrate every robot along the line")
+        frames = frames[:len(places)]
         own = [params_from_config(cfg, f, place=p, **param_overrides) for f, p in zip(frames, places)]
         # the table keeps a target until it has passed the last robot's downstream line
         line = replace(own[0], downstream_mm=max(p.downstream_mm for p in own))
@@ -104,8 +106,8 @@ class TrackingPlanner:
                                   tools=tools or ToolGeometry.from_config(place.tools),
                                   move_time=TrapezoidMoveTime(rcfg.max_speed_mm_s, rcfg.max_accel_mm_s2),
                                   in_workspace=FastWorkspace(workspace_from(rcfg)))
-            self.robots.append(RobotPlanner(self, k, pol, params, cfg.bins if place is None else place.bins,
-                                            cfg.robot if place is None else place.robot, start_wait_s=start_wait_s,
+            self.robots.append(RobotPlanner(self, k, pol, params, place.bins,
+                                            place.robot, start_wait_s=start_wait_s,
                                             early_s=early_s, replan_s=replan_s, deferred=deferred))
         first = self.robots[0]
         self.params = first.params
