@@ -46,15 +46,14 @@ def _line_check(timeline: list[tuple[str, int, str]], picks: list[dict[str, Any]
 def _per_robot(names: tuple[str, ...], picks: list[dict[str, Any]], records: list[dict[str, Any]],
                bin_for_label: dict[str, int], hours: float) -> dict[str, dict[str, Any]]:
     """Each robot's figures: its own count (pick.done) and the truth's (what it binned)."""
+    from cell.sim.truth import binned_by_robot
+
     out: dict[str, dict[str, Any]] = {}
-    labels = {r["oid"]: r["label"] for r in records if r["kind"] == "spawn"}
-    for k, name in enumerate(names):
+    for name, (binned, right) in zip(names, binned_by_robot(records, bin_for_label, len(names))):
         mine = [p for p in picks if p.get("robot", names[0]) == name]
         ok_ends = [p["t_end_ns"] / 1e9 for p in mine if p["result"] == "ok"]
-        binned = [r for r in records if r["kind"] == "fate" and r["fate"] == "binned" and r.get("robot", 0) == k]
-        right = sum(1 for r in binned if bin_for_label.get(labels.get(r["oid"], "")) == r.get("bin"))
         out[name] = {"picks": len(mine), "picks_ok": sum(1 for p in mine if p["result"] == "ok"),
-                     "binned": len(binned), "successful": right,
+                     "binned": binned, "successful": right,
                      "picks_per_hour": right / hours if hours else 0.0,
                      "last_ok_s": max(ok_ends) if ok_ends else None}
     return out

@@ -148,7 +148,8 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
             proc.kill()
     bins = {b: i for i, b in enumerate(cfg.bins)}
     bin_for_label = {lab: bins[r.bin] for r in cfg.recipes for lab in r.labels if r.bin in bins}
-    s = truth_mod.summary(truth_mod.read(truth_path), bin_for_label=bin_for_label)
+    records = truth_mod.read(truth_path)
+    s = truth_mod.summary(records, bin_for_label=bin_for_label)
     attempts = s["attempts"]
     own = status["picks_ok"] + status["picks_failed"]
     return {"scenario": sc.name, "seconds": seconds, "successful": s["success"], "attempted": attempts,
@@ -157,18 +158,17 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
             "self_reported": {"ok": status["picks_ok"], "picks": own,
                               "success_rate": status["picks_ok"] / own if own else math.nan},
             "state": status["state"], "fault": status["fault"], "scan": stats.as_dict(),
-            "robots": _robots_truth(status["robots"], truth_mod.read(truth_path), bin_for_label, seconds),
+            "robots": _robots_truth(status["robots"], records, bin_for_label, seconds),
             "host_floor": floor, "truth_log": str(truth_path), "why": why_report}
 
 
 def _robots_truth(robots: list[dict[str, Any]], records: list[dict[str, Any]], bin_for_label: dict[str, int],
                   seconds: float) -> list[dict[str, Any]]:
     """Each robot's own count beside what the truth says it binned into the right bin."""
-    labels = {r["oid"]: r["label"] for r in records if r["kind"] == "spawn"}
+    from cell.sim.truth import binned_by_robot
+
     out = []
-    for k, r in enumerate(robots):
-        right = sum(1 for f in records if f["kind"] == "fate" and f["fate"] == "binned" and f.get("robot", 0) == k
-                    and bin_for_label.get(labels.get(f["oid"], "")) == f.get("bin"))
+    for r, (_, right) in zip(robots, binned_by_robot(records, bin_for_label, len(robots))):
         out.append({"name": r["name"], "picks_ok": r["picks_ok"], "picks_failed": r["picks_failed"],
                     "fault": r["fault"], "successful": right, "picks_per_hour": right * 3600.0 / seconds})
     return out

@@ -65,6 +65,20 @@ def read(path: Path | str) -> list[dict[str, Any]]:
         return [json.loads(line) for line in f if line.strip()]
 
 
+def binned_by_robot(records: Iterable[dict[str, Any]], bin_for_label: dict[str, int],
+                    robots: int) -> list[tuple[int, int]]:
+    """For each robot of a line (index 0 = the first): (objects it binned, of them in their own bin)."""
+    records = list(records)
+    labels = {r["oid"]: r["label"] for r in records if r["kind"] == "spawn"}
+    out = [[0, 0] for _ in range(robots)]
+    for r in records:
+        if r["kind"] == "fate" and r["fate"] == "binned" and 0 <= r.get("robot", 0) < robots:
+            cell = out[r.get("robot", 0)]
+            cell[0] += 1
+            cell[1] += bin_for_label.get(labels.get(r["oid"], "")) == r.get("bin")
+    return [(a, b) for a, b in out]
+
+
 def summary(records: Iterable[dict[str, Any]], bin_for_label: dict[str, int] | None = None,
             include_open: bool = False) -> dict[str, Any]:
     """Success, recovery and purity from a truth log.

@@ -191,3 +191,15 @@ def test_d_an_object_held_by_robot_1_moves_with_robot_1s_tool_and_renders():
     assert np.allclose(xy1, site.held_world(obj)[:2])
     assert w.sites[0].holding is None
     assert len(w.poll_frames()) > 30  # the camera kept rendering while robot 1 held it
+
+
+def test_the_truth_counts_what_each_robot_binned_and_how_much_of_it_rightly() -> None:
+    from cell.sim.truth import binned_by_robot
+
+    recs = [{"kind": "spawn", "oid": 1, "label": "can"}, {"kind": "spawn", "oid": 2, "label": "can"},
+            {"kind": "spawn", "oid": 3, "label": "bag"},
+            {"kind": "fate", "oid": 1, "fate": "binned", "bin": 1, "robot": 0},
+            {"kind": "fate", "oid": 2, "fate": "binned", "bin": 0, "robot": 1},  # a can in the plastic bin
+            {"kind": "fate", "oid": 3, "fate": "binned", "bin": 0, "robot": 1},
+            {"kind": "fate", "oid": 4, "fate": "missed"}]
+    assert binned_by_robot(recs, {"can": 1, "bag": 0}, 3) == [(1, 1), (2, 1), (0, 0)]
