@@ -194,7 +194,7 @@ class Controller:
         elif k is CommandKind.STOP:
             ok, text = self._stop(now, events, robot)
         elif k is CommandKind.RESET:
-            ok, text = self._reset(inp, events)
+            ok, text = self._reset(inp, now, events)
         elif k is CommandKind.CALIBRATE:
             ok, text = self._calibrate(cmd.arg, inp, now, events)
         else:
@@ -236,10 +236,10 @@ class Controller:
         events.append(Event("cell.idle", (("reason", "operator stop"),)))
         return True, "the cell is idle"
 
-    def _reset(self, inp: InputImage, events: list[Event]) -> Verdict:
+    def _reset(self, inp: InputImage, now: int, events: list[Event]) -> Verdict:
         cell = self.cell
         if cell.current is not CellState.FAULT and any(st.fault is not None for st in self.stations):
-            back = self._clear_station_faults(inp, events)
+            back = self._clear_station_faults(inp, now, events)
             still = [f"{st.name} ({st.fault.reason.value}: {st.fault.detail})" for st in self.stations
                      if st.fault is not None]
             if not back:
@@ -467,16 +467,16 @@ class Controller:
             st.fault = StationFault(reason, detail, now)
             running = [o.name for o in self.stations if o.fault is None]
             events.append(Event("robot.stopped", (("robot", st.name), ("reason", reason.value), ("detail", detail),
-                                                  ("running", tuple(running)))))
+                                                  ("running", tuple(running)), ("t_ns", now))))
 
-    def _clear_station_faults(self, inp: InputImage, events: list[Event]) -> list[str]:
+    def _clear_station_faults(self, inp: InputImage, now: int, events: list[Event]) -> list[str]:
         """``cell reset`` while the line runs degraded: the robots whose cause is gone sort again."""
         back = []
         for st in self.stations:
             if st.fault is not None and station_problem(st.devices(inp)) is None:
                 st.fault = None
                 back.append(st.name)
-                events.append(Event("robot.back", (("robot", st.name),)))
+                events.append(Event("robot.back", (("robot", st.name), ("t_ns", now))))
         return back
 
     def _robot_out(self, st: Station, robot: list[RobotCommand]) -> list[RobotCommand]:

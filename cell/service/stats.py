@@ -246,7 +246,8 @@ class StatsDB:
                 policy=f.get("policy"), robot=f.get("robot"))
             return True
         if name in ("robot.stopped", "robot.back"):
-            t = f["t_wall"] if "t_wall" in f else time.time()
+            t = f["t_wall"] if "t_wall" in f else self.wall_of(f["t_ns"]) if f.get("t_ns") is not None \
+                else time.time()
             running = f.get("running")
             with self.conn:
                 self.conn.execute("BEGIN")

@@ -209,17 +209,17 @@ def test_a_line_of_robots_is_counted_per_robot_with_its_stops(tmp_path) -> None:
     from cell.core.image import Event
     from cell.service.stats import StatsDB
 
-    db = StatsDB(tmp_path / "s.db")
+    db = StatsDB(tmp_path / "s.db", wall_of=lambda ns: 1000.0 + ns / 1e9)
     for robot, result in (("r1", "ok"), ("r1", "empty_grasp"), ("r2", "ok")):
         db.write_event(Event("pick.done", (("target", 1), ("category", "carton"), ("result", result),
                                            ("t_wall", 100.0), ("robot", robot))))
     db.write_event(Event("robot.stopped", (("robot", "r2"), ("reason", "estop"), ("detail", "pressed"),
-                                           ("running", ("r1",)), ("t_wall", 101.0))))
+                                           ("running", ("r1",)), ("t_ns", 5_000_000_000))))
     s = db.summary()
     assert s.by_robot == {"r1": {"attempted": 2, "succeeded": 1, "stops": 0},
                           "r2": {"attempted": 1, "succeeded": 1, "stops": 1}}
-    assert db.conn.execute("SELECT robot, event, reason, running FROM robot_stops").fetchall() == [
-        ("r2", "stopped", "estop", "r1")]
+    assert db.conn.execute("SELECT t, robot, event, reason, running FROM robot_stops").fetchall() == [
+        (1005.0, "r2", "stopped", "estop", "r1")]  # when it stopped, not when the writer got to it
 
 
 def test_a_statistics_file_written_before_robots_had_a_column_gets_it(tmp_path) -> None:  # noqa: ANN001
