@@ -29,11 +29,7 @@ def _spawn_sim(scenario: str, seed: int | None, truth: Path, log: Path,
     args = [sys.executable, "-m", "cell.cli.sim_live", "run", "--json", "--scenario", scenario,
             "--robot-port", "0", "--modbus-port", "0", "--frame-port", "0", "--truth", str(truth), "--no-rtu"]
     if len(offsets) > 1:
-        spacing = {round(b - a, 6) for a, b in zip(offsets, offsets[1:])}
-        if len(spacing) != 1:
-            raise ValueError("the live simulator stands its robots evenly along the belt; "
-                             f"robots.line has offsets {list(offsets)}")
-        args += ["--robots", str(len(offsets)), "--spacing-mm", str(spacing.pop())]
+        args += ["--robots", str(len(offsets)), "--spacing-mm", str(even_spacing(offsets))]
     if seed is not None:
         args += ["--seed", str(seed)]
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -45,6 +41,15 @@ def _spawn_sim(scenario: str, seed: int | None, truth: Path, log: Path,
         proc.wait(timeout=10)
         raise RuntimeError(f"the live simulator did not start; see {log}")
     return proc, live_addresses_from_json(line)
+
+
+def even_spacing(offsets: tuple[float, ...]) -> float:
+    """The one distance between neighbouring robots; the live simulator stands them evenly."""
+    spacing = {round(b - a, 6) for a, b in zip(offsets, offsets[1:])}
+    if len(spacing) != 1:
+        raise ValueError(f"robots.line has offsets {list(offsets)} mm: the live simulator stands its robots evenly "
+                         "along the belt (use --robots N --spacing-mm D, or offsets k·D)")
+    return spacing.pop()
 
 
 def _calibration(cfg: Config, scenario: Any, recalibrate: bool, log: Any) -> None:
@@ -88,6 +93,9 @@ def run_demo(cfg: Config, scenario_name: str, seconds: float, seed: int | None =
     from cell.sim import truth as truth_mod
 
     log = get_logger()
+    offsets = tuple(p.offset_mm for p in cfg.robots)
+    if len(offsets) > 1:
+        even_spacing(offsets)  # before minutes of calibration, not after
     sc = load_scenario(scenario_name)
     cfg = sim_config(cfg, sc, None)
     _calibration(cfg, sc, recalibrate, log)
@@ -203,7 +211,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
         from cell.config.timing import with_overrides
 
         cfg = replace(cfg, timing=with_overrides(cfg.timing, rt_priority=args.rt, scan_period_ms=args.period_ms))
-    d = run_demo(cfg, args.scenario, args.seconds, args.seed, args.recalibrate, why=args.why, web=args.web)
+    try:
+        d = run_demo(cfg, args.scenario, args.seconds, args.seed, args.recalibrate, why=args.why, web=args.web)
+    except ValueError as exc:  # a line the live simulator cannot stand (uneven robots)
+        print(f"cell demo: {exc}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(d, default=str))
         return 0

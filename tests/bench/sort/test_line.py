@@ -51,3 +51,19 @@ def test_bad_line_options_are_named(argv, words, capsys) -> None:  # noqa: ANN00
     err = capsys.readouterr().err
     for w in words:
         assert w in err, err
+
+
+def test_the_demo_refuses_a_line_the_live_simulator_cannot_stand_before_calibrating() -> None:
+    from dataclasses import replace
+    from pathlib import Path
+
+    from cell.cli.demo import even_spacing, run_demo
+    from cell.config.loader import load_config
+    from cell.config.robots import Line, replicate
+
+    assert even_spacing((0.0, 1200.0, 2400.0)) == 1200.0
+    cfg = replicate(load_config(Path(__file__).resolve().parents[3] / "cell.yaml"), 3)
+    r1, r2, r3 = cfg.robots
+    uneven = replace(cfg, line=Line((r1, r2, replace(r3, offset_mm=3000.0)), True))
+    with pytest.raises(ValueError, match=r"offsets \[0.0, 1200.0, 3000.0\] mm.*evenly"):
+        run_demo(uneven, "paper-clean", 1.0)
