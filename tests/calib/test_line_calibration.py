@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -72,3 +73,14 @@ def test_the_api_takes_a_robot_number_for_a_jog() -> None:
     for bad in ({"axis": "z", "delta": -5, "robot": 0}, {"belt": "forward", "robot": 2}, {"robot": 2}):
         with pytest.raises(RequestError):
             jog_command(bad)
+
+
+def test_a_malformed_robot_entry_in_the_file_is_named(line_cal) -> None:  # noqa: ANN001
+    from cell.calib.calfile import CalibFileError, from_dict, to_dict
+
+    d = to_dict(line_cal[1].calib)
+    for bad, words in (([{"name": "r2"}], "robots[0]: result: missing"),
+                       ([{"result": {}}], "robots[0]: must be a mapping with the robot's name"),
+                       ("r2", "robots: must be a list")):
+        with pytest.raises(CalibFileError, match=re.escape(words)):
+            from_dict({**d, "robots": bad}, "cal.yaml")
